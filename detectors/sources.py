@@ -8,11 +8,22 @@ video arrives on UDP 11111 after `streamon`; OpenCV's FFmpeg backend reads it as
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+
+
+class Frame(NamedTuple):
+    """One camera frame: when it was read (monotonic s), the BGR image, and the capture
+    time stamp the stream carried (the SITL camera's ``X-Timestamp``), NaN when none."""
+
+    read_mono_s: float
+    image: np.ndarray
+    stamp_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -38,7 +49,7 @@ class FrameSource:
     def __init__(self, cfg: SourceConfig):
         self.cfg = cfg
         self._lock = threading.Lock()
-        self._frame: tuple[float, np.ndarray] | None = None
+        self._frame: Frame | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters = {"frames": 0, "read_failures": 0, "reconnects": 0}
@@ -78,7 +89,7 @@ class FrameSource:
             failures = 0
             self.counters["frames"] += 1
             with self._lock:
-                self._frame = (time.monotonic(), frame)
+                self._frame = Frame(time.monotonic(), frame)
         if cap is not None:
             cap.release()
 
@@ -87,8 +98,8 @@ class FrameSource:
         self._thread.start()
         return self
 
-    def latest(self) -> tuple[float, np.ndarray] | None:
-        """(monotonic read time, BGR frame) of the newest frame, or None."""
+    def latest(self) -> Frame | None:
+        """The newest frame (no capture stamp: OpenCV drops stream metadata), or None."""
         with self._lock:
             return self._frame
 

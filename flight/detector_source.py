@@ -15,10 +15,13 @@ in; estimate out; thread-safe), :class:`DetectorPersonSource` is the asyncio she
 pulls a frame per drone at the camera rate on the loop (so clock reads stay on the loop
 thread) and runs detection in a worker thread, never in a tick.
 
-Frame time: a frame is stamped with the app clock when the pump picks it up, minus
-``detector.frame_latency_s`` (capture + JPEG + transport; ~50 ms on loopback MJPEG, more
-for the Tello's H.264). Any error of that figure shows up as a lag of the estimate of the
-same size along the person's and the drone's motion (at 1.5 m/s, 50 ms is 7.5 cm).
+Frame time: a frame whose stream carries its capture time (the SITL camera server's
+``X-Timestamp`` part header, in the simulated time the app's ``flight.clock = "sim"`` runs
+on; read by :class:`aircap.detectors.mjpeg.MjpegSource`) is stamped with it. Any other frame
+(OpenCV streams, the Tello's H.264, a stamp outside the pose history: another clock) is
+stamped with the app clock when the pump picks it up, minus ``detector.frame_latency_s``
+(capture + JPEG + transport); an error of that figure shows up as a lag of the estimate of
+the same size along the person's and the drone's motion (at 1.5 m/s, 50 ms is 7.5 cm).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import numpy as np
 from aircap.core.messages import DroneState, PersonEstimate
 
 DETECTOR_KINDS = ("aruco", "onnx")
+FRAME_STAMPS = ("auto", "arrival")
 CAMERA_MODELS = ("firefly", "tello")
 
 
@@ -62,6 +66,9 @@ class DetectorConfig:
     aruco_dictionary: str = "DICT_4X4_50"
     rate_hz: float = 5.0  # frames processed per second and drone (at most)
     frame_latency_s: float = 0.05
+    # "auto": a frame's capture stamp (X-Timestamp) when it lies in the pose history, else
+    # arrival - frame_latency_s; "arrival": always arrival - frame_latency_s.
+    frame_stamps: str = "auto"
     pose_history_s: float = 3.0
     # No accepted measurement (own or a teammate's) for this long -> lost; the filter coasts
     # on its constant-velocity prediction until then.
@@ -74,6 +81,9 @@ class DetectorConfig:
     def __post_init__(self):
         if self.kind not in DETECTOR_KINDS:
             raise ValueError(f"detector.kind must be one of {DETECTOR_KINDS}, got {self.kind!r}")
+        if self.frame_stamps not in FRAME_STAMPS:
+            raise ValueError(f"detector.frame_stamps must be one of {FRAME_STAMPS}, got "
+                             f"{self.frame_stamps!r}")
         if self.camera_model not in CAMERA_MODELS:
             raise ValueError(f"detector.camera_model must be one of {CAMERA_MODELS}, got "
                              f"{self.camera_model!r}")
@@ -189,8 +199,21 @@ class DetectorCore:
         self.poses = PoseHistory(cfg.pose_history_s)
         self._lock = threading.Lock()
         self.counters = {"frames": 0, "bad_frames": 0, "no_pose": 0, "empty": 0,
-                         "detected": 0, "detector_errors": 0}
+                         "detected": 0, "detector_errors": 0, "stamped": 0, "foreign_stamps": 0}
+        self.stamp_ages: deque[float] = deque(maxlen=4096)  # pickup - capture (s), stamped
         self.last_error = ""
+
+    def frame_time(self, now: float, stamp_s: float) -> float:
+        """The time a frame was captured: its stream stamp when it is usable, else
+        ``now - frame_latency_s``. A stamp in the future (beyond a tick's clock jitter) or
+        older than the pose history is in another clock: counted, not used."""
+        if self.cfg.frame_stamps == "auto" and math.isfinite(stamp_s):
+            if now - self.cfg.pose_history_s <= stamp_s <= now + 0.2:
+                self.counters["stamped"] += 1
+                self.stamp_ages.append(now - stamp_s)
+                return stamp_s
+            self.counters["foreign_stamps"] += 1
+        return now - self.cfg.frame_latency_s
 
     def add_pose(self, s: DroneState | None) -> None:
         with self._lock:
@@ -248,8 +271,10 @@ class DetectorPersonSource:
     """The asyncio shell: one :class:`DetectorCore` per drone of this process.
 
     ``grabbers``: drone id -> callable(now) returning a BGR frame, a zero-argument callable
-    that makes one (run in the worker thread), or None (no new frame);
-    by default a :class:`~aircap.detectors.sources.FrameSource` on the configured URL.
+    that makes one (run in the worker thread), a :class:`~aircap.detectors.sources.Frame`
+    (its ``stamp_s``: capture time), or None (no new frame); by default the reader of the
+    configured URL (:func:`aircap.detectors.mjpeg.open_source`: our MJPEG reader for
+    ``http://``, OpenCV for the rest).
     ``swarm_of``: drone id -> SwarmChannel (for measurements to / from other processes).
     """
 
@@ -288,9 +313,10 @@ class DetectorPersonSource:
 
     # ------------------------------------------------------------------ shell
     def _url_grabber(self, index: int, drone_id: int):
-        from aircap.detectors.sources import FrameSource, SourceConfig
+        from aircap.detectors.mjpeg import open_source
+        from aircap.detectors.sources import SourceConfig
 
-        src = FrameSource(SourceConfig(self.cfg.url_for(index, drone_id))).start()
+        src = open_source(SourceConfig(self.cfg.url_for(index, drone_id))).start()
         self._sources.append(src)
         last = [None]
 
@@ -299,7 +325,7 @@ class DetectorPersonSource:
             if f is None or f[0] == last[0]:
                 return None
             last[0] = f[0]
-            return f[1]
+            return f
 
         return grab
 
@@ -315,6 +341,8 @@ class DetectorPersonSource:
             self._tasks.append(asyncio.create_task(self._pump(d)))
 
     async def _pump(self, drone_id: int) -> None:
+        from aircap.detectors.sources import Frame
+
         loop = asyncio.get_running_loop()
         core = self.cores[drone_id]
         period = 1.0 / self.cfg.rate_hz
@@ -341,7 +369,10 @@ class DetectorPersonSource:
                 core.last_error = f"grab: {e}"
                 frame = None
             if frame is not None:
-                t_frame = now - self.cfg.frame_latency_s
+                stamp = math.nan
+                if isinstance(frame, Frame):
+                    frame, stamp = frame.image, frame.stamp_s
+                t_frame = core.frame_time(now, stamp)
                 await loop.run_in_executor(None, core.process_frame, t_frame, frame)
                 self._share(drone_id)
                 next_t = now + period
@@ -385,7 +416,12 @@ class DetectorPersonSource:
         return "; ".join(out) or "none"
 
     def counters(self) -> dict:
-        return {d: {**c.counters, **c.tracker.counters} for d, c in self.cores.items()}
+        out = {}
+        for d, c in self.cores.items():
+            out[d] = {**c.counters, **c.tracker.counters}
+            if c.stamp_ages:
+                out[d]["stamp_age_ms_p50"] = round(float(np.median(c.stamp_ages)) * 1e3, 1)
+        return out
 
     def close(self) -> None:
         for t in self._tasks:

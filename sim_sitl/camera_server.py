@@ -11,10 +11,14 @@ camera model: intrinsics, mount pitch and offset) and serves them at
 ``http://127.0.0.1:PORT/cam/<k>`` (:class:`~aircap.sim_sitl.mjpeg.MjpegServer`), the way an
 IP camera is read: ``aircap fly --target detector --camera http://127.0.0.1:8554/cam/0``.
 
-Frame time: a frame is the scene at the simulated instant of the newest mocap sample; the
-flight side stamps it on arrival (``detector.frame_latency_s``). The latency this adds is
-render (~20-80 ms for a 2040 x 1086 Firefly frame on a loaded 2-core box) + JPEG + loopback
-+ decode, measured and printed by ``--stats`` as ``render_ms``.
+Frame time: a frame is the scene at the simulated instant of the person's newest mocap
+sample (the drones' poses brought to that instant along their velocity when their sample
+is a tick apart), and each MJPEG part carries that instant as ``X-Timestamp`` (simulated
+seconds, the clock ``aircap fly`` runs on under the SITL with ``flight.clock = "sim"``), so
+the flight side looks up its pose at the capture time whatever the render (~20-150 ms for a
+2040 x 1086 Firefly frame on a loaded 2-core box, ``--stats``: ``render_ms``), JPEG,
+loopback and decode took. A reader that drops part headers (OpenCV) falls back to the
+arrival time minus ``detector.frame_latency_s``.
 
 ``--truth FILE`` writes the person's true track (simulated t, x, y, z, vx, vy, yaw) as
 .npy at exit: the detector proof scores estimates against it.
@@ -42,6 +46,8 @@ class CameraScene:
         self.height_m = height_m
         self.mocap = MocapCore(person_id)
         self.mocap.time_sink = self._on_time
+        self.mocap.on_update = self._on_body
+        self.body_t: dict[int, float] = {}  # sender (simulated) time of each body's sample
         self.sim_t = math.nan
         self.phase = 0.0
         self._last_person_t = math.nan
@@ -50,6 +56,10 @@ class CameraScene:
 
     def _on_time(self, t: float) -> None:
         self.sim_t = t if not math.isfinite(self.sim_t) else max(self.sim_t, t)
+
+    def _on_body(self, bid: int, _st, msg) -> None:
+        if msg.time_usec > 0:
+            self.body_t[bid] = msg.time_usec * 1e-6
 
     def receive(self, data: bytes, now: float) -> None:
         before = self.mocap.bodies.get(self.mocap.person_id)
@@ -69,20 +79,36 @@ class CameraScene:
 
     def snapshot(self):
         """(joints (14, 3), person yaw, [(pos, yaw, roll, pitch) or None per drone])."""
+        s = self.stamped_snapshot()
+        return None if s is None else s[1]
+
+    def stamped_snapshot(self, max_shift_s: float = 0.1):
+        """(capture time, snapshot): the scene at the person's newest sample time (simulated
+        s; NaN when the feed carries no time). A drone sample up to ``max_shift_s`` older or
+        newer is moved to that instant along its velocity (bodies arrive one datagram
+        each, so a snapshot can fall between the person's and a drone's sample of a tick)."""
         from aircap.task.person import skeleton_joints
 
         p = self.mocap.bodies.get(self.mocap.person_id)
         if p is None:
             return None
+        t = self.body_t.get(self.mocap.person_id, math.nan)
         v = math.hypot(*p.velocity_enu_m_s[:2])
         J = skeleton_joints(np.asarray(p.position_enu_m, float), p.yaw_rad, self.phase, v,
                             self.height_m)
         poses = []
         for k in range(self.num_drones):
             s = self.mocap.bodies.get(k + 1)
-            poses.append(None if s is None else (np.asarray(s.position_enu_m, float), s.yaw_rad,
-                                                 s.roll_rad, s.pitch_rad))
-        return J, p.yaw_rad, poses
+            if s is None:
+                poses.append(None)
+                continue
+            pos = np.asarray(s.position_enu_m, float)
+            dt = t - self.body_t.get(k + 1, t)
+            if math.isfinite(dt) and dt != 0.0:
+                pos = pos + np.clip(dt, -max_shift_s, max_shift_s) * np.asarray(
+                    s.velocity_enu_m_s, float)
+            poses.append((pos, s.yaw_rad, s.roll_rad, s.pitch_rad))
+        return t, (J, p.yaw_rad, poses)
 
 
 async def serve(scene: CameraScene, camera, rate_hz: float, port: int, mocap_bind,
@@ -109,10 +135,10 @@ async def serve(scene: CameraScene, camera, rate_hz: float, port: int, mocap_bin
                 await asyncio.sleep(0.005)
                 continue
             next_t = max(next_t + 1.0 / rate_hz, t) if math.isfinite(next_t) else t
-            snap = scene.snapshot()
-            if snap is None:
+            ss = scene.stamped_snapshot()
+            if ss is None:
                 continue
-            J, pyaw, poses = snap
+            t_frame, (J, pyaw, poses) = ss
             for k, pose in enumerate(poses):
                 if pose is None:
                     continue
@@ -120,7 +146,7 @@ async def serve(scene: CameraScene, camera, rate_hz: float, port: int, mocap_bin
                 img = await loop.run_in_executor(None, renderers[k].render, pose[0], pose[1], J,
                                                  pyaw, pose[2], pose[3])
                 stats["render_ms"].append((time.perf_counter() - w0) * 1e3)
-                srv.publish(k, img)
+                srv.publish(k, img, t_frame)
                 stats["frames"] += 1
     finally:
         feed.close()

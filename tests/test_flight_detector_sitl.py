@@ -6,6 +6,7 @@ import math
 import socket
 
 import numpy as np
+import pytest
 
 from aircap.core.camera import FIREFLY
 from aircap.core.messages import DroneState
@@ -45,8 +46,24 @@ def test_scene_from_mocap_gait_and_truth():
     assert len(sc.truth) == 19
 
 
+def test_stamped_snapshot_is_the_person_sample_time():
+    sc = CameraScene(1)
+    for k in range(5):
+        for d in _datagrams(0.1 * k):
+            sc.receive(d, 0.0)
+    # the person's sample of the next tick is in, the drone's not yet: the drone's pose is
+    # moved to the person's instant along its velocity
+    moving = DroneState(0.5, 1, (7.0, 0.0, 6.0), (2.0, 0.0, 0.0), math.pi)
+    sc.receive(MavCodec(1).pack(odometry_from_state(moving, int(0.5e6))), 0.0)
+    sc.receive(_datagrams(0.52)[0], 0.0)  # person only
+    t, (_J, _yaw, poses) = sc.stamped_snapshot()
+    assert t == pytest.approx(0.52)
+    assert poses[0][0][0] == pytest.approx(7.04, abs=1e-3)
+
+
 def test_camera_server_serves_frames_the_detector_reads():
-    from aircap.detectors.sources import FrameSource, SourceConfig
+    from aircap.detectors.mjpeg import MjpegSource
+    from aircap.detectors.sources import SourceConfig
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free loopback UDP port
         s.bind(("127.0.0.1", 0))
@@ -63,7 +80,7 @@ def test_camera_server_serves_frames_the_detector_reads():
                                          stats, say=lambda _s: None))
         await asyncio.sleep(0.2)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        src = FrameSource(SourceConfig(f"http://127.0.0.1:{hport}/cam/0", reconnect_s=0.2))
+        src = MjpegSource(SourceConfig(f"http://127.0.0.1:{hport}/cam/0", reconnect_s=0.2))
         src.start()
         got = None
         try:
@@ -83,8 +100,10 @@ def test_camera_server_serves_frames_the_detector_reads():
 
     got, stats = asyncio.run(main())
     assert got is not None and stats["frames"] >= 1
-    frame = got[1]
+    frame = got.image
     assert frame.shape == (FIREFLY.height_px, FIREFLY.width_px, 3)
+    # stamped with the simulated time of the mocap sample it shows (the feed's 25 Hz grid)
+    assert 0.0 <= got.stamp_s <= 6.0 and abs(got.stamp_s / 0.04 - round(got.stamp_s / 0.04)) < 1e-3
     core = DetectorCore(1, DetectorConfig(camera="x"))
     for k in range(5):
         core.add_pose(DroneState(0.1 * k, 1, DRONE.position_enu_m, yaw_rad=math.pi))
