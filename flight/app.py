@@ -134,8 +134,15 @@ class FlightApp:
                 from aircap.core.camera import TELLO
 
                 camera = TELLO
+            from aircap.flight.limits import action_limits, explain_refusal
+
+            # The policy's declared action limits must fit the vehicle link's (a Tello's rc
+            # scale) and the safety layer's speed limits; the runtime checks them at load and
+            # before every swap.
+            limits = action_limits(self.cfg)
             expect = PolicyExpectations(num_drones=team, camera=camera,
-                                        batch=len(self.cfg.drones))
+                                        batch=len(self.cfg.drones),
+                                        **{f: lim.value for f, lim in limits.items()})
             from aircap.runtime.holder import RuntimeConfig
 
             try:
@@ -144,7 +151,8 @@ class FlightApp:
                     cfg=RuntimeConfig(face_person_gain=fl.face_person_gain),
                     now=self.clock.now() if not self.clock.is_sim else 0.0)
             except PolicyError as e:
-                raise PreflightRefused("policy", str(e)) from None
+                raise PreflightRefused("policy", f"{e.path}: " + "; ".join(
+                    explain_refusal(e.problems, limits))) from None
         pol = getattr(self.runtime, "active", None)
         meta = getattr(pol, "metadata", None)
         if meta is None:

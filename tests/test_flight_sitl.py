@@ -27,7 +27,10 @@ FENCE = "docs/examples/fence.toml"
 def hover_policy(path, spec=None, camera=FIREFLY, action=(0.0, 0.0, 0.0, 0.0)):
     """A constant action whatever the observation (default zero: hover in place)."""
     spec = spec or ObservationSpec(1)
-    act = ActionSpec()
+    # a Tello policy must stay within the Tello's rc scale (1 m/s) and the default [safety]
+    # yaw rate (1.5 rad/s), or pre-flight refuses it (aircap.flight.limits)
+    act = ActionSpec() if camera is FIREFLY else ActionSpec(max_vxy_m_s=1.0,
+                                                            max_yaw_rate_rad_s=1.5)
     model = build_mlp_policy([(np.zeros((4, spec.dim)), np.array(action))], np.zeros(spec.dim),
                              np.ones(spec.dim), act.high, make_metadata(spec, act, camera))
     return save_model(model, path)
