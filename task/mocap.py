@@ -805,10 +805,167 @@ def _k_normals(rng, size):
     return rng.standard_normal(size)
 
 
+# --------------------------------------------------------------------------------------
+# Draws from an SFC64 Generator inside the kernels
+# --------------------------------------------------------------------------------------
+# numba's Generator support calls the bit generator through a function pointer for every
+# number (~10 ns a normal here), which made the draws a quarter of an environment step.
+# When the Generator's bit generator is numpy's SFC64 (the environment's noise Generator
+# is one), the kernels instead advance a copy of its 4-word state with SFC64's own step
+# function and turn the words into normals with numpy's ziggurat (numpy's tables, as
+# ported by numba), inlined into the loops; the wrappers then store the state back. So the
+# numbers *are* that Generator's ``standard_normal()`` / ``random()`` stream, bit for bit
+# (tests/test_mocap.py compares them with numpy's), only drawn ~4x faster. Any other
+# bit generator takes numba's generic path (the same numbers as numpy, slower).
+# Why hand-written: SFC64's step is four lines (numpy/random/src/sfc64/sfc64.h) and no
+# library exposes an inlinable, state-in-registers version of a numpy bit generator.
+# Draw sources of the kernels: the noise arrays, a numba Generator, an SFC64 state.
+_SRC_ARRAYS, _SRC_GENERATOR, _SRC_SFC64 = 0, 1, 2
+if HAVE_NUMBA:
+    from numba.np.random._constants import fi_double as _ZIG_F
+    from numba.np.random._constants import ki_double as _ZIG_K_U64
+    from numba.np.random._constants import wi_double as _ZIG_W
+    from numba.np.random._constants import ziggurat_nor_inv_r as _ZIG_INV_R
+    from numba.np.random._constants import ziggurat_nor_r as _ZIG_R
+
+    _ZIG_K = _ZIG_K_U64.astype(np.int64)  # all < 2**52
+    _U11, _U9, _U3, _U24, _U40, _U1 = (np.uint64(x) for x in (11, 9, 3, 24, 40, 1))
+    _U8, _U0xFF, _MANT = np.uint64(8), np.uint64(0xFF), np.uint64(0x000FFFFFFFFFFFFF)
+    _INV_2_53 = 1.0 / 9007199254740992.0
+
+
+@njit(cache=True, inline="always")
+def _sfc_step(a, b, c, w):
+    """numpy's sfc64_next on the state (a, b, c, counter w): (output, new state)."""
+    tmp = a + b + w
+    return tmp, b ^ (b >> _U11), c + (c << _U3), ((c << _U24) | (c >> _U40)) + tmp, w + _U1
+
+
+@njit(cache=True, inline="always")
+def _sfc_next(st):
+    """One SFC64 word from the state array st (uint64[4]: a, b, c, counter), in place."""
+    r, st[0], st[1], st[2], st[3] = _sfc_step(st[0], st[1], st[2], st[3])
+    return r
+
+
+@njit(cache=True, inline="always")
+def _sfc_double(st):
+    """numpy's next_double: the top 53 bits of a word, in [0, 1)."""
+    return np.float64(np.int64(_sfc_next(st) >> _U11)) * _INV_2_53
+
+
+@njit(cache=True, inline="always")
+def _zig_first(r):
+    """The ziggurat's first try on word r: (x, accepted, idx, rabs).
+
+    numpy's random_standard_normal, written for speed with the same numbers: the mantissa
+    bits fit an int64 (signed conversion and compare are cheaper than unsigned ones), and
+    the sign is a multiplication by +-1 (exact, -0.0 included) instead of a branch that
+    mispredicts every other draw."""
+    idx = np.intp(r & _U0xFF)
+    rabs = np.int64((r >> _U9) & _MANT)
+    sign = 1.0 - 2.0 * np.float64(np.int64((r >> _U8) & _U1))
+    x = (np.float64(rabs) * _ZIG_W[idx]) * sign
+    return x, rabs < _ZIG_K[idx], idx, rabs
+
+
+@njit(cache=True)
+def _zig_rest(st, x, idx, rabs):
+    """The rest of numpy's ziggurat loop after a rejected first try (~1 % of the draws)."""
+    while True:
+        if idx == 0:  # the tail beyond r
+            while True:
+                xx = -_ZIG_INV_R * np.log1p(-_sfc_double(st))
+                yy = -np.log1p(-_sfc_double(st))
+                if yy + yy > xx * xx:
+                    if (rabs >> 8) & 1:
+                        return -(_ZIG_R + xx)
+                    return _ZIG_R + xx
+        elif ((_ZIG_F[idx - 1] - _ZIG_F[idx]) * _sfc_double(st) + _ZIG_F[idx]
+              < np.exp(-0.5 * x * x)):
+            return x
+        x, ok, idx, rabs = _zig_first(_sfc_next(st))
+        if ok:
+            return x
+
+
+@njit(cache=True, inline="always")
+def _fill_normals(src, rng, st, out, start, count):
+    """out[start:start + count] = standard normals, drawn in order from the source.
+
+    The SFC64 state lives in registers for the loop (kept in the array, every store to
+    ``out`` would force a reload on the draws' dependency chain)."""
+    if src != _SRC_SFC64:
+        for i in range(start, start + count):
+            out[i] = rng.standard_normal()
+        return
+    a, b, c, w = st[0], st[1], st[2], st[3]
+    for i in range(start, start + count):
+        r, a, b, c, w = _sfc_step(a, b, c, w)
+        x, ok, idx, rabs = _zig_first(r)
+        if not ok:
+            st[0], st[1], st[2], st[3] = a, b, c, w
+            x = _zig_rest(st, x, idx, rabs)
+            a, b, c, w = st[0], st[1], st[2], st[3]
+        out[i] = x
+    st[0], st[1], st[2], st[3] = a, b, c, w
+
+
+@njit(cache=True, inline="always")
+def _fill_uniforms(src, rng, st, out, start, count):
+    """out[start:start + count] = uniforms in [0, 1) (numpy's random()), in order."""
+    if src != _SRC_SFC64:
+        for i in range(start, start + count):
+            out[i] = rng.random()
+        return
+    a, b, c, w = st[0], st[1], st[2], st[3]
+    for i in range(start, start + count):
+        r, a, b, c, w = _sfc_step(a, b, c, w)
+        out[i] = np.float64(np.int64(r >> _U11)) * _INV_2_53
+    st[0], st[1], st[2], st[3] = a, b, c, w
+
+
+@njit(cache=True)
+def _k_sfc_fill(rng, st, out, normal):
+    if normal:
+        _fill_normals(_SRC_SFC64, rng, st, out, 0, out.size)
+    else:
+        _fill_uniforms(_SRC_SFC64, rng, st, out, 0, out.size)
+
+
+class _DrawSource:
+    """How a wrapper hands ``rng`` to a kernel: (src, rng, state); ``done`` stores the
+    state back into an SFC64 Generator."""
+
+    def __init__(self, rng):
+        self.rng = rng
+        self._bg = None
+        if rng is None:
+            self.src, self.kernel_rng, self.state = _SRC_ARRAYS, _NO_RNG, _NO_STATE
+        elif HAVE_NUMBA and isinstance(rng.bit_generator, np.random.SFC64):
+            self._bg = rng.bit_generator
+            self._full = self._bg.state
+            self.src, self.kernel_rng = _SRC_SFC64, _NO_RNG
+            self.state = np.array(self._full["state"]["state"], dtype=np.uint64)
+        else:
+            self.src, self.kernel_rng, self.state = _SRC_GENERATOR, rng, _NO_STATE
+
+    def done(self):
+        if self._bg is not None:
+            self._full["state"]["state"] = self.state
+            self._bg.state = self._full
+
+
 def _std_normal(rng: np.random.Generator, shape) -> np.ndarray:
     """Exactly rng.standard_normal(shape) (same numbers, same stream position)."""
     size = int(np.prod(shape))
     if HAVE_NUMBA and size > 0 and isinstance(rng, np.random.Generator):
+        d = _DrawSource(rng)
+        if d.src == _SRC_SFC64:
+            out = np.empty(size)
+            _k_sfc_fill(_NO_RNG, d.state, out, True)
+            d.done()
+            return out.reshape(shape)
         return _k_normals(rng, size).reshape(shape)
     return rng.standard_normal(shape)
 
@@ -945,36 +1102,20 @@ def multiview_numpy(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos
 # fixed count per view whatever the data. ``SceneNoise.draw`` draws the same numbers into
 # arrays, which ``scene_errors`` also accepts and ``scene_errors_reference`` replays
 # through the separate functions: tests/test_mocap.py checks all three agree.
-@njit(cache=True)
-def _k_take(rng, inline, root, art, n, k, s_root, s_art):
-    """A view's root (3) and articulation (J, 3) normals: drawn, or copied from arrays."""
-    if inline:
-        for c in range(3):
-            s_root[c] = rng.standard_normal()
-        for j in range(s_art.shape[0]):
-            for c in range(3):
-                s_art[j, c] = rng.standard_normal()
-    else:
-        for c in range(3):
-            s_root[c] = root[n, k, c]
-        for j in range(s_art.shape[0]):
-            for c in range(3):
-                s_art[j, c] = art[n, k, j, c]
-
-
 @njit(cache=True, fastmath=False)
 def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_tri, do_mv,
-                    rng, inline, sv_root, sv_art, det_noise, det_u01, mv_root, mv_art,
+                    src, rng, st, sv_root, sv_art, det_noise, det_u01, mv_root, mv_art,
                     sv_j, sv_w, tri_j, mv_j, mv_w):
     nn, kk = cam_pos.shape[0], cam_pos.shape[1]
     nj = joints.shape[1]
-    # this view's noise: drawn here (inline) or copied from the arrays
-    s_root = np.empty(3)
-    s_art = np.empty((nj, 3))
-    d_nz = np.empty((nj, 2))
+    # this view's noise: drawn here (src: a Generator or an SFC64 state) or copied from the
+    # arrays (src _SRC_ARRAYS)
+    inline = src != _SRC_ARRAYS
+    # flat: root (3) then articulation (J x 3) / the pixel normals (J x 2) / uniforms (J)
+    s_nz = np.empty(3 + 3 * nj)
+    d_nz = np.empty(2 * nj)
     d_u = np.empty(nj)
-    m_root = np.empty(3)
-    m_art = np.empty((nj, 3))
+    m_nz = np.empty(3 + 3 * nj)
     uv = np.empty((nj, 2))
     z = np.empty(nj)
     inimg = np.empty(nj, dtype=np.bool_)
@@ -1002,43 +1143,32 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
         syaw = np.sin(yaw[n])
         for k in range(kk):
             if do_sv:
-                if inline:  # (written out: a helper call per view costs its arguments' refcounts)
-                    for c in range(3):
-                        s_root[c] = rng.standard_normal()
-                    for j in range(nj):
-                        for c in range(3):
-                            s_art[j, c] = rng.standard_normal()
+                if inline:
+                    _fill_normals(src, rng, st, s_nz, 0, 3 + 3 * nj)
                 else:
                     for c in range(3):
-                        s_root[c] = sv_root[n, k, c]
+                        s_nz[c] = sv_root[n, k, c]
                     for j in range(nj):
                         for c in range(3):
-                            s_art[j, c] = sv_art[n, k, j, c]
+                            s_nz[3 + 3 * j + c] = sv_art[n, k, j, c]
             if do_tri:
                 if inline:
-                    for j in range(nj):
-                        d_nz[j, 0] = rng.standard_normal()
-                        d_nz[j, 1] = rng.standard_normal()
-                    for j in range(nj):
-                        d_u[j] = rng.random()
+                    _fill_normals(src, rng, st, d_nz, 0, 2 * nj)
+                    _fill_uniforms(src, rng, st, d_u, 0, nj)
                 else:
                     for j in range(nj):
-                        d_nz[j, 0] = det_noise[n, k, j, 0]
-                        d_nz[j, 1] = det_noise[n, k, j, 1]
+                        d_nz[2 * j] = det_noise[n, k, j, 0]
+                        d_nz[2 * j + 1] = det_noise[n, k, j, 1]
                         d_u[j] = det_u01[n, k, j]
             if do_mv:
-                if inline:  # (written out: a helper call per view costs its arguments' refcounts)
-                    for c in range(3):
-                        m_root[c] = rng.standard_normal()
-                    for j in range(nj):
-                        for c in range(3):
-                            m_art[j, c] = rng.standard_normal()
+                if inline:
+                    _fill_normals(src, rng, st, m_nz, 0, 3 + 3 * nj)
                 else:
                     for c in range(3):
-                        m_root[c] = mv_root[n, k, c]
+                        m_nz[c] = mv_root[n, k, c]
                     for j in range(nj):
                         for c in range(3):
-                            m_art[j, c] = mv_art[n, k, j, c]
+                            m_nz[3 + 3 * j + c] = mv_art[n, k, j, c]
             det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz = _k_view(
                 P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
             ray[k, 0] = rx
@@ -1051,8 +1181,8 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                     ok = inimg[j] and det and not (d_u[j] < phide[j])
                     if ok:
                         sig = base * (1.0 + pxo * occl[j])
-                        u = uv[j, 0] + sig * d_nz[j, 0]
-                        v = uv[j, 1] + sig * d_nz[j, 1]
+                        u = uv[j, 0] + sig * d_nz[2 * j]
+                        v = uv[j, 1] + sig * d_nz[2 * j + 1]
                         ok = np.isfinite(u) and np.isfinite(v)
                         t_xn[j, k] = (u - cx) * ifx
                         t_yn[j, k] = (v - cy) * ify
@@ -1068,7 +1198,7 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
             art0 = (P[_SVA] * trunc_f * (1.0 + P[_SVS] * sin_v * sin_v)
                     * (1.0 + P[_SVB] * 0.5 * (1.0 - cos_v)))
             if do_sv:
-                z0, z1, z2 = s_root[0], s_root[1], s_root[2]
+                z0, z1, z2 = s_nz[0], s_nz[1], s_nz[2]
                 zp = z0 * rx + z1 * ry + z2 * rz
                 e0 = sig_lat * (z0 - zp * rx) + (sig_depth * zp) * rx
                 e1 = sig_lat * (z1 - zp * ry) + (sig_depth * zp) * ry
@@ -1079,9 +1209,9 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                     e = missing
                     if inimg[j] and det:
                         art = art0 * (1.0 + svo * occl[j])
-                        dx = (joints[n, j, 0] + e0 + art * s_art[j, 0]) - joints[n, j, 0]
-                        dy = (joints[n, j, 1] + e1 + art * s_art[j, 1]) - joints[n, j, 1]
-                        dz = (joints[n, j, 2] + e2 + art * s_art[j, 2]) - joints[n, j, 2]
+                        dx = (joints[n, j, 0] + e0 + art * s_nz[3 + 3 * j]) - joints[n, j, 0]
+                        dy = (joints[n, j, 1] + e1 + art * s_nz[4 + 3 * j]) - joints[n, j, 1]
+                        dz = (joints[n, j, 2] + e2 + art * s_nz[5 + 3 * j]) - joints[n, j, 2]
                         d = math.sqrt(dx * dx + dy * dy + dz * dz)
                         if np.isfinite(d):
                             e = d
@@ -1090,7 +1220,7 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                 sv_j[n, k] = s / nj
                 sv_w[n, k] = sw / wsum
             if do_mv:
-                z0, z1, z2 = m_root[0], m_root[1], m_root[2]
+                z0, z1, z2 = m_nz[0], m_nz[1], m_nz[2]
                 zp = z0 * rx + z1 * ry + z2 * rz
                 e0 = sig_lat * (z0 - zp * rx) + (sig_depth * zp) * rx
                 e1 = sig_lat * (z1 - zp * ry) + (sig_depth * zp) * ry
@@ -1101,9 +1231,9 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                     if not ok:
                         continue
                     art = art0 * (1.0 + svo * occl[j])
-                    f_x[j, k, 0] = joints[n, j, 0] + e0 + art * m_art[j, 0]
-                    f_x[j, k, 1] = joints[n, j, 1] + e1 + art * m_art[j, 1]
-                    f_x[j, k, 2] = joints[n, j, 2] + e2 + art * m_art[j, 2]
+                    f_x[j, k, 0] = joints[n, j, 0] + e0 + art * m_nz[3 + 3 * j]
+                    f_x[j, k, 1] = joints[n, j, 1] + e1 + art * m_nz[4 + 3 * j]
+                    f_x[j, k, 2] = joints[n, j, 2] + e2 + art * m_nz[5 + 3 * j]
                     # _k_fuse's precisions ip = 1 / max(sp, 1e-9)^2, iq likewise with sq,
                     # without the square roots and with one division for both (equal to
                     # rounding).
@@ -1198,22 +1328,23 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
 
 
 @njit(cache=True)
-def _k_draw_views(rng, do_sv, do_tri, do_mv, sv_root, sv_art, det_noise, det_u01, mv_root,
-                  mv_art):
-    # _k_scene_errors' inline draws, in its order, into the arrays.
+def _k_draw_views(src, rng, st, do_sv, do_tri, do_mv, sv_root, sv_art, det_noise, det_u01,
+                  mv_root, mv_art):
+    # _k_scene_errors' inline draws, in its order, into the (C-contiguous) arrays.
     nj = sv_art.shape[2]
-    for n in range(mv_root.shape[0]):
-        for k in range(mv_root.shape[1]):
-            if do_sv:
-                _k_take(rng, True, sv_root, sv_art, n, k, sv_root[n, k], sv_art[n, k])
-            if do_tri:
-                for j in range(nj):
-                    det_noise[n, k, j, 0] = rng.standard_normal()
-                    det_noise[n, k, j, 1] = rng.standard_normal()
-                for j in range(nj):
-                    det_u01[n, k, j] = rng.random()
-            if do_mv:
-                _k_take(rng, True, mv_root, mv_art, n, k, mv_root[n, k], mv_art[n, k])
+    sv_r, sv_a = sv_root.reshape(-1), sv_art.reshape(-1)
+    mv_r, mv_a = mv_root.reshape(-1), mv_art.reshape(-1)
+    d_n, d_u = det_noise.reshape(-1), det_u01.reshape(-1)
+    for v in range(mv_root.shape[0] * mv_root.shape[1]):
+        if do_sv:
+            _fill_normals(src, rng, st, sv_r, 3 * v, 3)
+            _fill_normals(src, rng, st, sv_a, 3 * nj * v, 3 * nj)
+        if do_tri:
+            _fill_normals(src, rng, st, d_n, 2 * nj * v, 2 * nj)
+            _fill_uniforms(src, rng, st, d_u, nj * v, nj)
+        if do_mv:
+            _fill_normals(src, rng, st, mv_r, 3 * v, 3)
+            _fill_normals(src, rng, st, mv_a, 3 * nj * v, 3 * nj)
 
 
 class SceneNoise:
@@ -1239,8 +1370,11 @@ class SceneNoise:
     def draw(self, rng: np.random.Generator, single: bool, tri: bool, multi: bool) -> None:
         if not HAVE_NUMBA:  # pragma: no cover - numba is a dependency
             raise RuntimeError("SceneNoise.draw needs numba")
-        _k_draw_views(rng, bool(single), bool(tri), bool(multi), self.sv_root, self.sv_art,
-                      self.det_noise, self.det_u01, self.mv_root, self.mv_art)
+        d = _DrawSource(rng)
+        _k_draw_views(d.src, d.kernel_rng, d.state, bool(single), bool(tri), bool(multi),
+                      self.sv_root, self.sv_art, self.det_noise, self.det_u01, self.mv_root,
+                      self.mv_art)
+        d.done()
 
     def replay(self, single: bool, tri: bool, multi: bool) -> _Replay:
         """A stand-in Generator: each draw returns (a copy of) the next array."""
@@ -1297,17 +1431,20 @@ def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r
         out = {"sv_dj": np.full((n, k), np.nan), "sv_dw": np.full((n, k), np.nan),
                "tri_dj": np.full(n, np.nan), "mv_dj": np.full(n, np.nan),
                "mv_dw": np.full(n, np.nan)}
+    d = _DrawSource(rng)
     _k_scene_errors(_params(cfg, camera), _c(joints), _c(cam_pos), _c(r), _c(yaw), _c(w),
                     MISSING_JOINT_ERROR_M, float(cfg.tri_min_conditioning), bool(single),
-                    bool(tri), bool(multi), _NO_RNG if rng is None else rng, noise is None,
+                    bool(tri), bool(multi), d.src, d.kernel_rng, d.state,
                     src.sv_root, src.sv_art, src.det_noise, src.det_u01, src.mv_root,
                     src.mv_art, out["sv_dj"], out["sv_dw"], out["tri_dj"], out["mv_dj"],
                     out["mv_dw"])
+    d.done()
     return out
 
 
 _EMPTY_NOISE = SceneNoise(0, 0)
 _NO_RNG = np.random.default_rng(0)  # a placeholder argument: never drawn from
+_NO_STATE = np.zeros(4, dtype=np.uint64)  # likewise
 
 
 def scene_errors_reference(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos,

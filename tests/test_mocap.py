@@ -457,18 +457,24 @@ def _random_views(seed, n, k, camera):
     return j, c, r, yaw_p
 
 
-@settings(max_examples=20, deadline=None, derandomize=True)
+def _gen(seed, sfc64):
+    """A Generator on SFC64 (the kernels' inline draws) or PCG64 (numba's generic path)."""
+    bg = np.random.SFC64(seed) if sfc64 else np.random.PCG64(seed)
+    return np.random.Generator(bg)
+
+
+@settings(max_examples=24, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 3), st.sampled_from([FIREFLY, TELLO]),
-       st.booleans(), st.booleans(), st.booleans())
-def test_scene_errors_equal_the_separate_pieces(seed, k, camera, single, tri, multi):
+       st.booleans(), st.booleans(), st.booleans(), st.booleans())
+def test_scene_errors_equal_the_separate_pieces(seed, k, camera, single, tri, multi, sfc64):
     n = 60
     geom = _random_views(seed, n, k, camera)
-    rng = np.random.default_rng(seed + 1)
+    rng = _gen(seed + 1, sfc64)
     got = M.scene_errors(CFG, camera, *geom, single, tri, multi, rng=rng)
     after = rng.random()
     # the same numbers drawn into arrays: the same errors, bit for bit, the same stream
     noise = M.SceneNoise(n, k)
-    rng2 = np.random.default_rng(seed + 1)
+    rng2 = _gen(seed + 1, sfc64)
     noise.draw(rng2, single, tri, multi)
     assert rng2.random() == after
     again = M.scene_errors(CFG, camera, *geom, single, tri, multi, noise=noise)
@@ -487,10 +493,11 @@ def test_scene_errors_equal_the_separate_pieces(seed, k, camera, single, tri, mu
             np.testing.assert_allclose(got[key], v, rtol=tol, atol=tol)
 
 
-def test_scene_errors_draw_view_by_view_and_check_arguments():
+@pytest.mark.parametrize("sfc64", [False, True])
+def test_scene_errors_draw_view_by_view_and_check_arguments(sfc64):
     noise = M.SceneNoise(5, 2)
-    noise.draw(np.random.default_rng(3), True, True, False)
-    ref = np.random.default_rng(3)
+    noise.draw(_gen(3, sfc64), True, True, False)
+    ref = _gen(3, sfc64)
     for n in range(5):
         for k in range(2):  # view by view: single-view root, articulation, then detector
             np.testing.assert_array_equal(noise.sv_root[n, k], ref.standard_normal(3))
@@ -519,3 +526,22 @@ def test_scene_errors_draw_view_by_view_and_check_arguments():
         np.testing.assert_array_equal(a[key], a2[key])
     assert not np.array_equal(a["mv_dj"], c["mv_dj"])
     assert not np.array_equal(a["mv_dj"], b["mv_dj"])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2**40 + 7])
+def test_inline_sfc64_draws_are_numpys(seed):
+    """The kernels' inline SFC64 + ziggurat give exactly numpy's Generator(SFC64) numbers
+    (the same distribution by construction), rare ziggurat paths included, and leave the
+    Generator where numpy would."""
+    a, b = _gen(seed, True), _gen(seed, True)
+    got = M._std_normal(a, (400_000,))  # ~1 % of the draws take the wedge / tail paths
+    np.testing.assert_array_equal(got, b.standard_normal(400_000))
+    assert (np.abs(got) > M._ZIG_R).sum() > 5  # the tail beyond r was exercised
+    assert a.random() == b.random()
+    u = np.empty(1000)
+    st_ = np.array(a.bit_generator.state["state"]["state"], dtype=np.uint64)
+    M._k_sfc_fill(M._NO_RNG, st_, u, False)
+    np.testing.assert_array_equal(u, b.random(1000))
+    # what the kernels do with a PCG64 Generator: numba's port, numpy's numbers too
+    p, q = _gen(seed, False), _gen(seed, False)
+    np.testing.assert_array_equal(M._std_normal(p, (1000,)), q.standard_normal(1000))
