@@ -19,6 +19,7 @@ Exit codes: :mod:`aircap.flight.exitcodes`.
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import os
 import signal
@@ -111,6 +112,7 @@ class FlightApp:
         self.altitude_band = None
         self.action_spec = None
         self.missed_ticks = 0
+        self.gc_pauses: list[float] = []  # collector pauses while tracking (s), bounded
         self.interrupted = False
 
     # ------------------------------------------------------------------ setup
@@ -452,6 +454,12 @@ class FlightApp:
                                  on_trip=lambda why: self.say(f"WATCHDOG: {why}"))
         self.watchdog.start()
         wd_seen = 0
+        # Everything allocated so far (modules, policy, plugins) is long-lived: freeze it, so
+        # that a full collection during the flight only walks what the flight allocates
+        # (a full collection of the start-up heap, ~50k objects, takes 25-30 ms here).
+        gc.collect()
+        gc.freeze()
+        gc.callbacks.append(self._gc_timer)
         try:
             while not self.stop_event.is_set():
                 k += 1
@@ -481,11 +489,25 @@ class FlightApp:
                         self.action_tasks.append(asyncio.create_task(self._resume(dr)))
                 if len(self.tick_wall) < 200_000:
                     self.tick_wall.append(time.perf_counter() - w0)
+                for dr in flying:  # full log row groups go to their writer threads now,
+                    if dr.log is not None and dr.log.due:  # while the loop has time
+                        dr.log.flush()
                 if now >= end_t:
                     self.say(f"tracking time {fl.duration_s:g} s done")
                     break
         finally:
             self.watchdog.stop()
+            if self._gc_timer in gc.callbacks:
+                gc.callbacks.remove(self._gc_timer)
+            gc.unfreeze()
+
+    _gc_t0 = math.nan
+
+    def _gc_timer(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        elif len(self.gc_pauses) < 100_000 and self._gc_t0 == self._gc_t0:
+            self.gc_pauses.append(time.perf_counter() - self._gc_t0)
 
     async def _resume(self, dr: Drone):
         try:
@@ -683,14 +705,18 @@ class FlightApp:
             await self._shutdown()
 
     def _open_logs(self):
-        for dr in self.drones:
+        n = len(self.drones)
+        for i, dr in enumerate(self.drones):
             meta = {"drone_id": dr.cfg.id, "vehicle": dr.cfg.vehicle, "config": self.cfg.source,
                     "policy_path": self.cfg.flight.policy,
                     "policy_sha256": getattr(getattr(self.runtime, "active", None), "sha256", ""),
                     "rate_hz": self.cfg.flight.rate_hz, "clock": self.cfg.flight.clock,
                     "origin_lla": list(self.cfg.flight.origin_lla)}
             try:
-                dr.log = FlightLogWriter(self.cfg.log_path(dr.cfg), meta)
+                # first row groups of different sizes: the drones' logs never all flush
+                # in the same tick
+                dr.log = FlightLogWriter(self.cfg.log_path(dr.cfg), meta, rows_per_group=600,
+                                         first_group_rows=max(1, 600 * (i + 1) // n))
             except OSError as e:
                 raise PreflightRefused("flight log", f"cannot write {self.cfg.log_path(dr.cfg)}: "
                                        f"{e.strerror}") from None

@@ -11,13 +11,21 @@ the simulator stays cheap) run by an ``aircap sitl`` subprocess at real time, th
 MAVSDK instance per drone; the CPU figure is then this process's only (MAVSDK's C++ threads
 included). ``--vehicles kinematic`` flies in-process vehicles. The figure to compare with
 the 5 ms target is p99 jitter with 10 drones; an empty asyncio loop at the same rate is
-measured too, as the machine's own baseline.
+measured too, as the machine's own baseline, and the load average is reported: on a
+shared machine compare the cases with that baseline and with the tick's own work time
+(``tick_work_*``: the CPU-bound part the app controls), not only with the 5 ms.
+
+Per case: ``jitter_*`` is the tick's wake-up lateness; ``tick_out_*`` the lateness of the
+moment the commands are handed to the links (wake-up lateness + tick work);
+``setpoint_latency_*`` (MAVSDK only) from that hand-over to the setpoint call's return on
+the link's sender thread; ``gc_max_pause_ms`` the longest collector pause while tracking.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -107,6 +115,12 @@ def bench_case(n: int, duration_s: float, rate_hz: float, workdir: Path,
     warm = max(1, int(rate_hz))  # the first second warms caches and lazy imports: left out
     late = np.asarray(app.tick_late[warm:]) * 1e3
     work = np.asarray(app.tick_wall[warm:]) * 1e3
+    out_late = np.asarray([a + b for a, b in zip(late, work)])
+    sends = np.asarray([x for d in app.drones for x in getattr(d.link, "send_latency_s", ())
+                        ]) * 1e3
+
+    def pct(a, q):
+        return float(np.percentile(a, q)) if len(a) else math.nan
     wall = marks["wall1"] - marks["wall0"]
     cpu = marks["cpu1"] - marks["cpu0"]
     return {
@@ -115,8 +129,11 @@ def bench_case(n: int, duration_s: float, rate_hz: float, workdir: Path,
         "jitter_p50_ms": float(np.percentile(late, 50)) if len(late) else math.nan,
         "jitter_p99_ms": float(np.percentile(late, 99)) if len(late) else math.nan,
         "jitter_max_ms": float(late.max()) if len(late) else math.nan,
-        "tick_work_p50_ms": float(np.percentile(work, 50)) if len(work) else math.nan,
-        "tick_work_p99_ms": float(np.percentile(work, 99)) if len(work) else math.nan,
+        "tick_work_p50_ms": pct(work, 50), "tick_work_p99_ms": pct(work, 99),
+        "tick_out_p50_ms": pct(out_late, 50), "tick_out_p99_ms": pct(out_late, 99),
+        "setpoint_latency_p50_ms": pct(sends, 50), "setpoint_latency_p99_ms": pct(sends, 99),
+        "setpoint_timeouts": int(sum(getattr(d.link, "setpoint_timeouts", 0) for d in app.drones)),
+        "gc_max_pause_ms": 1e3 * max(app.gc_pauses, default=0.0),
         "cpu_per_drone_pct": 100.0 * cpu / max(wall, 1e-9) / n,
         "vehicles": ("PX4-like SITL (kinematic physics, separate process) via MAVSDK 4"
                      if vehicles == "sitl" else "kinematic (in-process)"),
@@ -147,21 +164,29 @@ def baseline_jitter(duration_s: float, rate_hz: float) -> dict:
 def run(args) -> int:
     counts = [int(x) for x in str(args.drones).split(",") if x.strip()]
     results = []
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="aircap-bench-fly-") as d:
         for n in counts:
             results.append(bench_case(n, args.duration, args.rate, Path(d), args.vehicles))
     base = baseline_jitter(min(args.duration, 5.0), args.rate)
+    load1 = os.getloadavg()
     out = {"bench": "fly", "cases": results, "baseline": base,
+           "loadavg_1min": [round(load0[0], 2), round(load1[0], 2)], "cpus": os.cpu_count(),
            "note": "machine shared with other jobs; figures vary with load"}
     if args.json:
         print(json.dumps(out))
     else:
+        print(f"load average (1 min) {load0[0]:.2f} at start, {load1[0]:.2f} at end, "
+              f"{os.cpu_count()} CPUs")
         print(f"baseline (empty asyncio loop): jitter p50 {base['jitter_p50_ms']:.2f} ms, "
               f"p99 {base['jitter_p99_ms']:.2f} ms, max {base['jitter_max_ms']:.2f} ms")
         for r in results:
             print(f"{r['drones']:3d} drones @ {r['rate_hz']:g} Hz: jitter p50 "
                   f"{r['jitter_p50_ms']:.2f} ms, p99 {r['jitter_p99_ms']:.2f} ms, max "
-                  f"{r['jitter_max_ms']:.2f} ms; tick work p99 {r['tick_work_p99_ms']:.2f} ms; "
+                  f"{r['jitter_max_ms']:.2f} ms; tick work p50 {r['tick_work_p50_ms']:.2f} / "
+                  f"p99 {r['tick_work_p99_ms']:.2f} ms; commands out p99 "
+                  f"{r['tick_out_p99_ms']:.2f} ms; setpoint latency p99 "
+                  f"{r['setpoint_latency_p99_ms']:.2f} ms; GC max {r['gc_max_pause_ms']:.1f} ms; "
                   f"CPU/drone {r['cpu_per_drone_pct']:.1f} %; missed {r['missed_ticks']}; "
                   f"exit {r['exit_code']}")
     return 0 if all(r["exit_code"] == 0 for r in results) else 1

@@ -4,18 +4,28 @@ The MAVLink edge of the app: the only module that sees NED/FRD for vehicle telem
 setpoints.
 
 * Pose: GLOBAL_POSITION_INT (MAVSDK ``position``) converted to ENU about the declared origin
-  with pymap3d; velocity from ``velocity_ned``; attitude from ``attitude_quaternion`` (NED/FRD
-  -> ENU/FLU). The quaternion's timestamp (the vehicle's time since boot: simulated time
+  (exactly, :class:`GeodeticToEnu`); velocity from ``velocity_ned``; attitude from
+  ``attitude_quaternion`` (NED/FRD -> ENU/FLU). The quaternion's timestamp (the vehicle's time since boot: simulated time
   under the SITL) feeds a :class:`~aircap.flight.clock.SimClock` when the app uses one.
 * Setpoints: ``set_velocity_body`` (BODY_NED = heading frame with FRD axes on PX4; yaw rate in
   deg/s in the API): our heading-frame FLU (vx, vy, vz, yaw rate CCW) becomes
-  (vx, -vy, -vz, -deg(yaw rate)). :meth:`set_command` only stores the latest command; a
-  sender task delivers it at most once per new command with a timeout, so a dead vehicle
-  never blocks the loop.
-* Hazards handled (see /work/shared/reference/flight-protocols.md): subscriptions are
-  drained by their own tasks that keep only the latest value; every call has a timeout;
-  the watchdog's :meth:`emergency_hold_blocking` uses the synchronous plugins directly,
-  from its own thread, because the event loop may be the thing that hung.
+  (vx, -vy, -vz, -deg(yaw rate)). :meth:`set_command` only stores the latest command; the
+  link's sender thread delivers it (synchronous plugin, at most once per new command), so
+  neither a dead vehicle nor the call itself ever runs on the event loop; a call in flight
+  longer than ``setpoint_timeout_s`` is counted (``setpoint_timeouts``).
+* Telemetry is polled, not streamed: MAVSDK's C++ core keeps the newest sample of every
+  message, and :meth:`state` (each tick) reads position, velocity and attitude with the
+  synchronous getters (a few microseconds each; the GIL is released in the C call), a
+  5 Hz task reads the slow items (armed, in air, battery, health, flight mode). The asyncio
+  subscriptions cost one MAVSDK-thread callback, one loop wake-up and one task step per
+  message (~40 per second per drone), each competing with the tick for the GIL and the
+  loop; with ten drones that was what made the loop late. The link is "heard" when a
+  polled sample changed (the attitude's vehicle time stamp moves with every message).
+  Only with a simulated clock is one stream kept (attitude), because the clock needs each
+  vehicle time stamp together with its arrival time.
+* Hazards handled (see /work/shared/reference/flight-protocols.md): every awaited call has
+  a timeout; the watchdog's :meth:`emergency_hold_blocking` uses the synchronous plugins
+  directly, from its own thread, because the event loop may be the thing that hung.
 * ArduPilot: offboard is GUIDED (MAVSDK maps it); health flags stay False until requested,
   so we set the telemetry rates and do not wait on ``is_armable``; arming is retried while
   the EKF settles.
@@ -25,6 +35,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+import threading
+import time
 
 import numpy as np
 import pymap3d
@@ -42,8 +54,45 @@ def command_to_body_frd(cmd: VelocityCommand) -> tuple[float, float, float, floa
     return float(vx), float(-vy), float(-vz), float(-math.degrees(cmd.yaw_rate_rad_s))
 
 
+class GeodeticToEnu:
+    """WGS-84 geodetic (deg, deg, m) -> ENU (m) about a fixed origin, exact (via ECEF).
+
+    Written out rather than calling ``pymap3d.geodetic2enu`` per sample because that generic
+    (array-capable) path costs ~300 us a call, 3 ms of every tick with ten drones; this one
+    precomputes the origin and costs a few microseconds. tests/test_flight_core.py checks
+    it against pymap3d to a micrometre.
+    """
+
+    A_M = 6378137.0  # WGS-84 semi-major axis
+    F = 1.0 / 298.257223563  # WGS-84 flattening
+    E2 = F * (2.0 - F)
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, alt0_m: float):
+        self.origin = (float(lat0_deg), float(lon0_deg), float(alt0_m))
+        p, lam = math.radians(lat0_deg), math.radians(lon0_deg)
+        self._sp, self._cp, self._sl, self._cl = math.sin(p), math.cos(p), math.sin(lam), math.cos(lam)
+        self._x0 = self._ecef(lat0_deg, lon0_deg, alt0_m)
+
+    def _ecef(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        p, lam = math.radians(lat_deg), math.radians(lon_deg)
+        sp, cp = math.sin(p), math.cos(p)
+        n = self.A_M / math.sqrt(1.0 - self.E2 * sp * sp)
+        return ((n + alt_m) * cp * math.cos(lam), (n + alt_m) * cp * math.sin(lam),
+                (n * (1.0 - self.E2) + alt_m) * sp)
+
+    def __call__(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        x, y, z = self._ecef(lat_deg, lon_deg, alt_m)
+        x0, y0, z0 = self._x0
+        dx, dy, dz = x - x0, y - y0, z - z0
+        sp, cp, sl, cl = self._sp, self._cp, self._sl, self._cl
+        t = cl * dx + sl * dy
+        return (-sl * dx + cl * dy, -sp * t + cp * dz, cp * t + sp * dz)
+
+
 class MavsdkLink(VehicleLink):
     OFFBOARD_PRESTREAM_S = 2.0  # PX4: the stream must be seen > 1 s before the switch
+    POLL_MIN_S = 0.002  # reads of the pose closer together than this reuse the last one
+    STATUS_POLL_S = 0.2  # armed / in air / battery / health / flight mode
 
     def __init__(self, d: DroneConfig, fl: FlightConfig, clock):
         super().__init__(d.id)
@@ -52,6 +101,7 @@ class MavsdkLink(VehicleLink):
         self.fl = fl
         self.clock = clock
         self.origin = fl.origin_lla
+        self._to_enu = GeodeticToEnu(*fl.origin_lla)
         self._mv = None
         self._system = None
         self._tasks: list[asyncio.Task] = []
@@ -61,12 +111,24 @@ class MavsdkLink(VehicleLink):
         self._heard = -math.inf
         self._pos_t = -math.inf
         self._cmd: VelocityCommand | None = None
-        self._cmd_event = asyncio.Event()
+        self._cmd_wake = threading.Event()
+        self._cmd_mono = math.nan  # monotonic time of the latest set_command
+        self._send_t0 = math.nan  # monotonic start of the set_velocity_body call in flight
+        self._sender_thread: threading.Thread | None = None
+        self._closing = False
+        self._loop = None
+        self._tel = None  # the synchronous Telemetry plugin (MAVSDK's latest values)
+        self._off = None  # the synchronous Offboard plugin (sender thread)
+        self._sample_key = None
+        self._polled_mono = -math.inf
         self.health = None
         self.vehicle_mode = "unknown"
         self.setpoint_errors = 0
         self.setpoints_sent = 0
+        self.setpoint_timeouts = 0
+        self.send_latency_s: list[float] = []  # set_command -> call returned (bounded)
         self.telemetry_drops = 0
+        self.polls = 0
 
     # ------------------------------------------------------------------ connection
     async def connect(self) -> None:
@@ -87,29 +149,36 @@ class MavsdkLink(VehicleLink):
         self.offboard = OffboardAsync(self._system)
         self.telemetry = TelemetryAsync(self._system)
         self.geofence = GeofenceAsync(self._system)
-        # Telemetry at the policy rate (each sample is a callback into Python; ten drones at
-        # 2x the rate measurably raised the loop's jitter), never below 10 Hz.
-        rate = max(10.0, self.fl.rate_hz)
-        for setter in ("set_rate_position", "set_rate_velocity_ned", "set_rate_attitude_quaternion",
-                       "set_rate_battery", "set_rate_in_air", "set_rate_health"):
+        # The pose at twice the policy rate (a polled sample is then at most half a period
+        # old; polling costs the same whatever the rate), never below 10 Hz; the slow items
+        # at 2 Hz, the battery at 1 Hz.
+        rate = max(10.0, 2.0 * self.fl.rate_hz)
+        for setter, hz in (("set_rate_position", rate), ("set_rate_velocity_ned", rate),
+                           ("set_rate_attitude_quaternion", rate), ("set_rate_battery", 1.0),
+                           ("set_rate_in_air", 2.0), ("set_rate_health", 2.0)):
             fn = getattr(self.telemetry, setter, None)
             if fn is None:
                 continue
             try:  # ArduPilot streams only what is asked for; PX4 may refuse some: fine
-                await asyncio.wait_for(fn(rate if "battery" not in setter else 1.0), 2.0)
+                await asyncio.wait_for(fn(hz), 2.0)
             except Exception:  # noqa: BLE001
                 pass
-        subs = (("subscribe_position", self._on_position),
-                ("subscribe_velocity_ned", self._on_velocity),
-                ("subscribe_attitude_quaternion", self._on_attitude),
-                ("subscribe_battery", self._on_battery),
-                ("subscribe_armed", self._on_armed),
-                ("subscribe_in_air", self._on_in_air),
-                ("subscribe_health", self._on_health),
-                ("subscribe_flight_mode", self._on_mode))
-        for name, cb in subs:
-            self._tasks.append(asyncio.create_task(self._drain(name, cb)))
-        self._tasks.append(asyncio.create_task(self._sender()))
+        from mavsdk.plugins.offboard import Offboard
+        from mavsdk.plugins.telemetry import Telemetry
+
+        raw = self._system._system  # the ctypes System under the asyncio wrapper
+        self._tel = getattr(self.telemetry, "_plugin", None) or Telemetry(raw)
+        self._off = getattr(self.offboard, "_plugin", None) or Offboard(raw)
+        self._loop = asyncio.get_running_loop()
+        self._refresh(force=True)
+        self._poll_status()
+        if getattr(self.clock, "is_sim", False) and hasattr(self.clock, "update"):
+            self._tasks.append(asyncio.create_task(
+                self._drain("subscribe_attitude_quaternion", self._on_attitude)))
+        self._tasks.append(asyncio.create_task(self._status_poller()))
+        self._sender_thread = threading.Thread(target=self._send_loop, daemon=True,
+                                               name=f"aircap-setpoint-{self.drone_id}")
+        self._sender_thread.start()
 
     async def _drain(self, name: str, cb) -> None:
         """Consume one subscription forever, keeping only the latest value."""
@@ -127,13 +196,55 @@ class MavsdkLink(VehicleLink):
                 await asyncio.sleep(0.5)
 
     # ------------------------------------------------------------------ telemetry
+    def _refresh(self, force: bool = False) -> None:
+        """Read the latest pose from MAVSDK's core; a changed sample means the link is alive."""
+        tel = self._tel
+        if tel is None:
+            return
+        m = time.monotonic()
+        if not force and m - self._polled_mono < self.POLL_MIN_S:
+            return
+        self._polled_mono = m
+        try:
+            p, v, q = tel.position(), tel.velocity_ned(), tel.attitude_quaternion()
+        except Exception:  # noqa: BLE001 - a destroyed plugin, a bad struct: counted
+            self.telemetry_drops += 1
+            return
+        self.polls += 1
+        key = (q.timestamp_us, q.w, q.x, p.latitude_deg, p.longitude_deg, p.absolute_altitude_m,
+               v.north_m_s, v.east_m_s, v.down_m_s)
+        if not math.isfinite(p.latitude_deg) or key == self._sample_key:
+            return  # no fix yet (MAVSDK's defaults are NaN), or nothing new since the last read
+        self._sample_key = key
+        self._on_position(p)
+        self._on_velocity(v)
+        self._set_attitude(q)
+
+    def _poll_status(self) -> None:
+        tel = self._tel
+        if tel is None:
+            return
+        for get, cb in (("armed", self._on_armed), ("in_air", self._on_in_air),
+                        ("battery", self._on_battery), ("health", self._on_health),
+                        ("flight_mode", self._on_mode)):
+            try:
+                cb(getattr(tel, get)())
+            except Exception:  # noqa: BLE001 - a bad sample is dropped, counted
+                self.telemetry_drops += 1
+
+    async def _status_poller(self) -> None:
+        """The slow items, and the pose while nobody asks for it (pre-flight, landing)."""
+        while True:
+            self._refresh()
+            self._poll_status()
+            await asyncio.sleep(self.STATUS_POLL_S)
+
     def _on_position(self, p) -> None:
         lat, lon, alt = p.latitude_deg, p.longitude_deg, p.absolute_altitude_m
         if not all(math.isfinite(v) for v in (lat, lon, alt)):
             self.telemetry_drops += 1
             return
-        e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *self.origin)
-        self._pos = (float(e), float(n), float(u))
+        self._pos = self._to_enu(lat, lon, alt)
         self._heard = self._pos_t = self.clock.now()
 
     def _on_velocity(self, v) -> None:
@@ -141,15 +252,21 @@ class MavsdkLink(VehicleLink):
         if np.all(np.isfinite(ve)):
             self._vel = (float(ve[0]), float(ve[1]), float(ve[2]))
 
-    def _on_attitude(self, q) -> None:
+    def _set_attitude(self, q) -> bool:
         qq = np.array([q.w, q.x, q.y, q.z], dtype=float)
         if not np.all(np.isfinite(qq)) or np.linalg.norm(qq) < 0.5:
             self.telemetry_drops += 1
-            return
+            return False
         att = attitude_enu_from_q_ned(qq)
         if att is None:
-            return
+            return False
         self._att = att
+        return True
+
+    def _on_attitude(self, q) -> None:
+        """One streamed sample (simulated clock only): it carries the vehicle's time."""
+        if not self._set_attitude(q):
+            return
         ts = getattr(q, "timestamp_us", 0) or 0
         if getattr(self.clock, "is_sim", False) and hasattr(self.clock, "update") and ts > 0:
             self.clock.update(ts * 1e-6)  # the vehicle's (simulated) time since boot
@@ -176,13 +293,15 @@ class MavsdkLink(VehicleLink):
         self.vehicle_mode = str(getattr(m, "name", m))
 
     def state(self) -> DroneState | None:
+        self._refresh()
         if self._pos is None:
             return None
         r, p, y = self._att
         return DroneState(self._pos_t, self.drone_id, self._pos, self._vel, y, r, p)
 
     def link_age(self, now: float) -> float:
-        return now - self._heard
+        self._refresh()  # (a sample read now is stamped a little after the caller's ``now``)
+        return max(0.0, now - self._heard)
 
     async def wait_healthy(self) -> None:
         while True:  # the app bounds this with health_timeout_s
@@ -254,27 +373,43 @@ class MavsdkLink(VehicleLink):
         self.mode = "offboard"
 
     def set_command(self, cmd: VelocityCommand) -> None:
+        m = time.monotonic()
+        t0 = self._send_t0
+        if t0 == t0 and m - t0 > self.fl.setpoint_timeout_s:  # (t0 is NaN when idle)
+            self.setpoint_timeouts += 1  # the new command waits for the call to return
         self._cmd = cmd
-        self._cmd_event.set()
+        self._cmd_mono = m
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            # Woken once the current loop callback (the tick) is done, so the sender thread
+            # does not take the GIL from the tick in the middle of it.
+            loop.call_soon(self._cmd_wake.set)
+        else:
+            self._cmd_wake.set()
 
-    async def _sender(self) -> None:
-        from mavsdk.asyncio.plugins.offboard import VelocityBodyYawspeed
+    def _send_loop(self) -> None:
+        """Sender thread: the latest command, at most once per set_command (latest wins)."""
+        from mavsdk.plugins.offboard import VelocityBodyYawspeed
 
-        while True:
-            await self._cmd_event.wait()
-            self._cmd_event.clear()
-            cmd = self._cmd
-            if cmd is None or self.mode != "offboard":
+        while not self._closing:
+            if not self._cmd_wake.wait(0.25):
+                continue
+            self._cmd_wake.clear()
+            cmd, c_mono = self._cmd, self._cmd_mono
+            off = self._off
+            if cmd is None or off is None or self.mode != "offboard" or self._closing:
                 continue
             f, r, d, yd = command_to_body_frd(cmd)
+            self._send_t0 = time.monotonic()
             try:
-                await asyncio.wait_for(self.offboard.set_velocity_body(
-                    VelocityBodyYawspeed(f, r, d, yd)), self.fl.setpoint_timeout_s)
+                off.set_velocity_body(VelocityBodyYawspeed(f, r, d, yd))
                 self.setpoints_sent += 1
-            except asyncio.CancelledError:
-                raise
-            except Exception:  # noqa: BLE001 - timeout or OffboardError: counted, next tick retries
+            except Exception:  # noqa: BLE001 - OffboardError: counted, next tick retries
                 self.setpoint_errors += 1
+            finally:
+                self._send_t0 = math.nan
+            if len(self.send_latency_s) < 200_000:
+                self.send_latency_s.append(time.monotonic() - c_mono)
 
     async def _stop_offboard(self) -> None:
         if self.mode == "offboard":
@@ -319,6 +454,12 @@ class MavsdkLink(VehicleLink):
             Action(raw).hold()
 
     async def close(self) -> None:
+        self._closing = True
+        self._cmd_wake.set()
+        th = self._sender_thread
+        if th is not None:  # before destroy(): the thread uses the plugin's handle
+            await asyncio.get_running_loop().run_in_executor(None, th.join, 2.0)
+            self._sender_thread = None
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:

@@ -291,7 +291,9 @@ def test_flight_log_row_groups_and_events(tmp_path):
         row = core.tick(L.TickInputs(10.0 + 0.1 * i, OWN, 0.0, (), PERSON)).row
         row.update(tick=i, tick_late_s=0.0, phase="track")
         w.append(row)
-        assert len(w._buf) < 7  # bounded in memory
+        if w.due:
+            w.flush()
+        assert w.buffered < 7  # bounded in memory
     w.append({"t_s": 1.0})  # wrong keys: dropped, counted
     w.event(11.0, "swap", "new.onnx")
     w.close()
@@ -305,6 +307,31 @@ def test_flight_log_row_groups_and_events(tmp_path):
     assert pq.read_table(events_path(path)).column("kind").to_pylist() == ["swap"]
     with pytest.raises(ValueError, match="not"):
         read_log(events_path(path))
+
+
+def test_flight_log_staggered_groups_written_off_the_caller(tmp_path):
+    """first_group_rows staggers the first flush; groups are written by the writer's thread,
+    in order, and close() waits for all of them."""
+    import pyarrow.parquet as pq
+
+    core = _core(safety=ClampFilter())
+    path = tmp_path / "d2.parquet"
+    with pytest.raises(ValueError, match="first_group_rows"):
+        FlightLogWriter(path, rows_per_group=7, first_group_rows=8)
+    w = FlightLogWriter(path, rows_per_group=7, first_group_rows=3)
+    for i in range(20):
+        row = core.tick(L.TickInputs(10.0 + 0.1 * i, OWN, 0.0, (), PERSON)).row
+        row.update(tick=i, tick_late_s=0.0, phase="track")
+        w.append(row)
+        assert w.due == (i in (2, 9, 16))
+        if w.due:
+            w.flush()
+    assert w._thread is not None and w._thread.name == "aircap-flightlog"
+    w.close()
+    f = pq.ParquetFile(path)
+    assert [f.metadata.row_group(g).num_rows for g in range(f.num_row_groups)] == [3, 7, 7, 3]
+    assert read_log(path).column("tick").to_pylist() == list(range(20))
+    assert w.rows_written == 20 and w.write_errors == 0 and w.dropped_backlog == 0
 
 
 def test_sim_clock_follows_samples():
@@ -448,3 +475,19 @@ def test_person_lost_holds_and_searches_and_the_hold_is_filtered():
     # The filtered hold moves away from the teammate 0.9 m ahead (inside the 1 m minimum).
     assert out.command.velocity_heading_m_s[0] < 0.0
     assert "hold and search" in out.row["reasons"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-80.0, 80.0), st.floats(-179.0, 179.0), st.floats(-400.0, 4000.0),
+       st.floats(-3000.0, 3000.0), st.floats(-3000.0, 3000.0), st.floats(-100.0, 500.0))
+def test_geodetic_to_enu_matches_pymap3d(lat0, lon0, alt0, e, n, u):
+    """The link's exact converter against pymap3d, for points up to 3 km from the origin."""
+    import pymap3d
+
+    from aircap.flight.mavsdk_link import GeodeticToEnu
+
+    lat, lon, alt = pymap3d.enu2geodetic(e, n, u, lat0, lon0, alt0)
+    got = GeodeticToEnu(lat0, lon0, alt0)(float(lat), float(lon), float(alt))
+    ref = pymap3d.geodetic2enu(lat, lon, alt, lat0, lon0, alt0)
+    assert np.allclose(got, [float(x) for x in ref], atol=1e-6, rtol=0)
+    assert np.allclose(got, [e, n, u], atol=1e-5, rtol=0)
