@@ -153,6 +153,34 @@ class BoxEstimator:
             covariance_m2=tuple(float(v) for v in cov.ravel()), kind="box",
         )
 
+    def _marker_plane_cue(self, c, ray, nh, out_m, above_m):
+        """(pelvis, covariance) from the marker's ray and the height it is worn at, or None
+        when the ray is too flat (or the camera not above the marker)."""
+        cfg, cam = self.cfg, self.camera
+        d = np.asarray(ray, float) / np.linalg.norm(ray)
+        pelvis_h = cfg.pelvis_height_frac * cfg.person_height_m
+        h_m = pelvis_h + above_m
+        dh = c[2] - h_m
+        depression = -math.asin(max(-1.0, min(1.0, d[2])))
+        if depression < cfg.min_depression_rad or dh < 0.3:
+            return None
+        s = dh / -d[2]
+        q = c + s * d
+        rho = math.hypot(q[0] - c[0], q[1] - c[1])
+        if rho < 1e-6:
+            return None
+        s_ang = math.hypot(cfg.pixel_std_px / cam.fx_px, cfg.pointing_std_rad)
+        # the marker's height follows the person's: height error / tan(depression) in range
+        s_hm = cfg.person_height_std_m * h_m / cfg.person_height_m
+        s_rho = math.hypot(dh * s_ang / math.sin(depression) ** 2,
+                           s_hm / math.tan(depression))
+        cov = _cov_along(np.array([q[0] - c[0], q[1] - c[1], 0.0]), s_rho, s * s_ang + 0.03)
+        cov[2, :2] = cov[:2, 2] = 0.0
+        cov[2, 2] = (cfg.person_height_std_m * cfg.pelvis_height_frac) ** 2 + 1e-4
+        pelvis = q - np.asarray(nh, float) * out_m
+        pelvis[2] = h_m - above_m
+        return pelvis, cov
+
     def from_marker(self, det: Detection, source_id: int, drone_pos, drone_yaw, roll=0.0,
                     pitch=0.0) -> PersonMeasurement | None:
         """Measurement (position and heading) from an ArUco marker pose."""
@@ -216,6 +244,16 @@ class BoxEstimator:
             s_lat = math.hypot(s_lat, z * cfg.pointing_std_rad)
             s_depth = math.hypot(s_depth, z * cfg.pointing_std_rad)
         cov = _cov_along(R @ t, s_depth + 0.03, s_lat)
+        # Height cue: the marker is worn at a known height (person-height prior), so the ray
+        # through its centre meets that horizontal plane, as the feet's ray meets the ground
+        # for a box. PnP depth from a marker of 10-20 px (12-20 m away) is poor, and worse
+        # in height: fused by information, the plane fixes the height and, seen from above,
+        # most of the range too.
+        plane = self._marker_plane_cue(c, R @ t, nh, out_m, above_m)
+        if plane is not None:
+            pelvis, cov = _fuse([pelvis, plane[0]], [cov, plane[1]])
+            if not np.all(np.isfinite(pelvis)):
+                return None
         yaw_std = math.atan2(cfg.pixel_std_px * z / cam.fx_px, cfg.marker_length_m) + 0.05
         return PersonMeasurement(
             t_s=det.t_s, source_id=source_id, position_enu_m=tuple(float(v) for v in pelvis),

@@ -73,9 +73,11 @@ class DetectorConfig:
     # No accepted measurement (own or a teammate's) for this long -> lost; the filter coasts
     # on its constant-velocity prediction until then.
     lost_after_s: float = 2.0
-    # Pointing uncertainty of a frame's pose (attitude telemetry vs frame time), rad: widens
-    # each measurement so that the filter averages pose jitter instead of following it.
-    pointing_std_rad: float = 0.05
+    # Pointing uncertainty of a frame's pose (attitude telemetry interpolated to the frame's
+    # time), rad: widens each measurement so that the filter averages pose jitter instead of
+    # following it. 0.02 with capture stamps; ~0.05 for arrival-stamped streams whose
+    # latency varies by 100 ms (the attitude then belongs to another instant).
+    pointing_std_rad: float = 0.02
     share: bool = True  # share measurements with teammates (siblings and swarm channel)
 
     def __post_init__(self):

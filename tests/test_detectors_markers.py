@@ -57,8 +57,31 @@ def test_pointing_uncertainty_widens_marker_covariance(rig):
     d = det.detect(r.render(DRONE, math.pi, J, 0.0), 0.0)[0]
     wide = BoxEstimator(FIREFLY, EstimatorConfig(pointing_std_rad=0.05))
     a, b = est.from_marker(d, 1, DRONE, math.pi), wide.from_marker(d, 1, DRONE, math.pi)
-    assert a.position_enu_m == b.position_enu_m  # same point, wider spread
-    assert np.all(np.linalg.eigvalsh(b.covariance - a.covariance) > -1e-12)
+    # about the same point (the PnP and height cues are weighted a little differently),
+    # a much wider spread
+    assert np.hypot(*np.subtract(a.position_enu_m, b.position_enu_m)[:2]) < 0.1
+    assert np.trace(b.covariance) > 4 * np.trace(a.covariance)
     assert b.covariance[1, 1] > 10 * a.covariance[1, 1]  # across the ray (north here)
     with pytest.raises(ValueError, match="pointing_std_rad"):
         EstimatorConfig(pointing_std_rad=-1.0)
+
+
+@pytest.mark.parametrize("rng_m", [8.0, 13.5])
+def test_marker_height_cue_fixes_height_and_range_far_away(rng_m):
+    """A marker 14 m away is ~19 px (at 8 m up, the top of the view): its PnP depth is off by
+    metres, mostly in height; the ray meeting the plane the marker is worn at keeps the pelvis
+    at its height and the range within decimetres (seed-free: the render is deterministic)."""
+    drone = np.array([rng_m, 0.0, 8.0])
+    r = CameraRenderer(FIREFLY)
+    det = ArucoDetector(FIREFLY, ArucoConfig(target_ids=(1, 2)))
+    errs = []
+    for k, yaw in enumerate((0.0, 0.3, -0.3, math.pi, math.pi - 0.3)):
+        J = skeleton_joints(np.array([0.0, 0.0, 0.93]), yaw, 0.7 * k, 1.0, 1.75)
+        ds = det.detect(r.render(drone, math.pi, J, yaw), 0.0)
+        for d in ds:
+            m = BoxEstimator(FIREFLY, EstimatorConfig(pointing_std_rad=0.02)).from_marker(
+                d, 1, drone, math.pi)
+            assert m is not None
+            assert abs(m.position_enu_m[2] - 0.93) < 0.05
+            errs.append(math.hypot(*m.position_enu_m[:2]))
+    assert len(errs) >= 3 and max(errs) < 0.4, errs
