@@ -330,8 +330,13 @@ def run(args) -> int:
     cpu_times: list = []
     done = 0
     b = 0
+    bad: list[int] = []
     while done < args.episodes:
         n = min(args.batch, args.episodes - done)
+        if args.only_batch is not None and b != args.only_batch:
+            done += n
+            b += 1
+            continue
         rng = np.random.default_rng([args.seed, b])
         eps = [make_episode(rng, cfg, args.drones) for _ in range(n)]
         # The harness allocates many short-lived messages; with the collector on, its
@@ -344,7 +349,7 @@ def run(args) -> int:
                           record=recorded if len(recorded) < 20000 else None)
         finally:
             gc.enable()
-        r.pop("_bad_episodes")
+        bad.extend(int(done + i) for i in r.pop("_bad_episodes"))
         t = r.pop("_times_ns", None)
         ct = r.pop("_cpu_times_ns", None)
         if t is not None and len(t):
@@ -364,6 +369,9 @@ def run(args) -> int:
         if not args.json:
             print(f"  {done}/{args.episodes} episodes, {time.perf_counter() - t_start:.0f} s",
                   flush=True)
+    # Global indices (batch = index // --batch) of the episodes with any violation: rerun
+    # one with --only-batch to look at it.
+    total["bad_episodes"] = bad
     if times:
         t = np.concatenate(times) / 1000.0
         total["filter_us_p50"] = float(np.percentile(t, 50))
@@ -423,6 +431,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--steps", type=int, default=200, help="ticks per episode (10 Hz)")
     parser.add_argument("--drones", type=int, default=2, help="drones per episode")
     parser.add_argument("--batch", type=int, default=250, help="episodes flown together")
+    parser.add_argument("--only-batch", type=int, default=None,
+                        help="fly only this batch of the run (same episodes as in the full run)")
     parser.add_argument("--unfiltered", action="store_true",
                         help="fly the adversaries without the filter (shows they do violate)")
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")

@@ -49,6 +49,12 @@ from aircap.safety.potential import potential
 
 _sqrt = math.sqrt
 _isfinite = math.isfinite
+# Candidate keep-out planes when the nearest one opposes the fence (see _escape_plane):
+# rotations about the vertical and tilts up, as (cos, sin).
+_ROTATIONS = tuple((math.cos(s * math.radians(a)), math.sin(s * math.radians(a)))
+                   for a in (20.0, 40.0, 60.0, 75.0) for s in (1.0, -1.0))
+_TILTS = tuple((math.cos(math.radians(a)), math.sin(math.radians(a)))
+               for a in (30.0, 60.0, 90.0))
 
 
 @dataclass(frozen=True)
@@ -360,7 +366,8 @@ class SafetyFilter:
 
     def _person_limit(self, px, py, pz, vx, vy, vz, pp, vp, R, top, margin, vmax, vzmax):
         """(nx, ny, nz, bound) of the keep-out cylinder (radius R, up to ``top``) for a
-        person who may close at ``vp``; None when it cannot bind this tick."""
+        person who may close at ``vp``, on the plane through the cylinder's nearest point;
+        None when it cannot bind this tick."""
         hxr, hyr = px - pp[0], py - pp[1]
         rh = math.hypot(hxr, hyr)
         if rh > 1e-9:
@@ -387,6 +394,120 @@ class SafetyFilter:
         if b <= -self._vbound:
             return None
         return nx, ny, nz, b
+
+    def _plane_bound(self, nx, ny, nz, px, py, pz, vx, vy, vz, pp, vp, R, top, margin,
+                     vmax, vzmax):
+        """(stop-point clearance D, bound b) of the keep-out on the separating plane of unit
+        normal n (nz >= 0): the cylinder's support function h(n) = n_xy.c + R |n_xy| +
+        nz top gives the clearance n.p - h(n), which for the nearest-point normal is the
+        distance that _person_limit uses and for any other normal is smaller (so a limit
+        on any such plane keeps the vehicle out as well)."""
+        nxy = math.hypot(nx, ny)
+        rho = nx * (px - pp[0]) + ny * (py - pp[1]) - R * nxy + nz * (pz - top)
+        D = rho + self._lag * (nx * vx + ny * vy + nz * vz - vp * nxy) - margin
+        b2 = self._bxy2 if nz * nz < 1e-6 else (self._bz2 if nxy < 1e-3 else self._bmix2)
+        return D, min(-self._cap(D, b2) + vp * nxy, vmax * nxy + vzmax * nz)
+
+    def _escape_plane(self, env, core, cons, px, py, pz, vx, vy, vz, pp, vp, R_env, top_env,
+                      margin, R_core, top_core, vmax, vzmax):
+        """The keep-out plane when the nearest-point one opposes a fence limit (a drone
+        pinned against the fence or under the ceiling with the person walking at it).
+
+        Any plane that separates the stop point from the (grown) cylinder keeps the
+        vehicle out (see _plane_bound); the nearest-point plane is only the one with the
+        most clearance, and when its normal points through the fence it leaves no command
+        (the half-spaces are anti-parallel) while sliding along the fence, or climbing
+        over the person, would. So a few candidate normals are tried (the nominal one
+        rotated about the vertical by +-20..75 deg and tilted up by 30..90 deg), each
+        scored by its slack: the most n.u any command within the speed limits and the
+        fence and altitude limits can reach, minus the plane's bound. The core's slack
+        counts first (lexicographically), then the envelope's. The winner is taken even
+        while the nominal plane is still feasible, so the vehicle starts sliding early,
+        while it still can. Candidates on which the stop point is already inside the core
+        are refused (no guarantee there). The LP over the disk and the fence half-planes
+        is solved exactly by enumerating its vertices (line-line and line-circle points,
+        plus the disk's own maximiser): at most ~5 half-planes, a closed form is cheaper
+        than any general solver's call overhead (scipy.optimize.linprog takes ~1 ms).
+        Returns (env, core) limits as _person_limit does."""
+        hs = []
+        hi_z = vzmax
+        for nx, ny, nz, b, kind, _l in cons:
+            if kind is FENCE:
+                hs.append((nx, ny, b))
+            elif kind is ALTITUDE and nz < 0.0 and -b < hi_z:
+                hi_z = -b  # max altitude: u_z <= -b
+        V = vmax
+        V2 = V * V * (1.0 + 1e-9)
+        pts = []
+        for i, (ax, ay, ab) in enumerate(hs):
+            if -V < ab < V:  # the line meets the speed circle
+                r = _sqrt(V * V - ab * ab)
+                pts.append((ab * ax - r * ay, ab * ay + r * ax))
+                pts.append((ab * ax + r * ay, ab * ay - r * ax))
+            for cx, cy, cb in hs[i + 1:]:
+                det = ax * cy - ay * cx
+                if det > 1e-12 or det < -1e-12:
+                    x = (ab * cy - cb * ay) / det
+                    y = (ax * cb - ab * cx) / det
+                    if x * x + y * y <= V2:
+                        pts.append((x, y))
+        pts = [(x, y) for x, y in pts
+               if all(nx * x + ny * y >= b - 1e-9 for nx, ny, b in hs)]
+
+        def reach(nx, ny):
+            """max (nx, ny).u over the horizontal feasible region (None: empty)."""
+            nxy = math.hypot(nx, ny)
+            if nxy > 1e-12:
+                k = V / nxy
+                ux, uy = nx * k, ny * k
+                if all(hx * ux + hy * uy >= b - 1e-9 for hx, hy, b in hs):
+                    return V * nxy
+            if not pts:
+                return None if nxy > 1e-12 or hs else 0.0
+            return max(nx * x + ny * y for x, y in pts)
+
+        n0 = core[:3] if core is not None else env[:3]
+        ex, ey = n0[0], n0[1]
+        exy = math.hypot(ex, ey)
+        if exy > 1e-9:
+            ex, ey = ex / exy, ey / exy
+        else:  # above the top: the horizontal direction away from the person's axis
+            ex, ey = px - pp[0], py - pp[1]
+            exy = math.hypot(ex, ey)
+            ex, ey = (ex / exy, ey / exy) if exy > 1e-9 else (1.0, 0.0)
+        cands = [n0]
+        for ca, sa in _ROTATIONS:
+            cands.append((ca * ex - sa * ey, sa * ex + ca * ey, 0.0))
+        for ce, se in _TILTS:
+            cands.append((ce * ex, ce * ey, se))
+        best = None
+        best_score = (-math.inf, -math.inf)
+        pb = self._plane_bound
+        D0 = None
+        for n in cands:
+            nx, ny, nz = n
+            r = reach(nx, ny)
+            if r is None:
+                return env, core  # the fence limits alone conflict: leave it to the solver
+            r += nz * hi_z
+            Dc, bc = pb(nx, ny, nz, px, py, pz, vx, vy, vz, pp, vp, R_core, top_core, 0.0,
+                        vmax, vzmax)
+            if D0 is None:
+                D0 = Dc
+            elif Dc < 0.0 and Dc < D0:
+                continue  # this plane does not separate the stop point from the core
+            _De, be = pb(nx, ny, nz, px, py, pz, vx, vy, vz, pp, vp, R_env, top_env, margin,
+                         vmax, vzmax)
+            sc = r - bc
+            score = (sc if sc < 0.0 else 0.0, r - be)
+            if score > best_score:
+                best_score, best, b_env, b_core = score, n, be, bc
+        if best is n0 or best is None:
+            return env, core
+        nx, ny, nz = best
+        vb = -self._vbound
+        return ((nx, ny, nz, b_env) if b_env > vb else None,
+                (nx, ny, nz, b_core) if b_core > vb else None)
 
     def fence_breached(self, pos) -> bool:
         return self.fence is not None and not self.fence.contains(pos)
@@ -604,10 +725,20 @@ class SafetyFilter:
             env = self._person_limit(px, py, pz, vx, vy, vz, pp, vp, R0 + infl, top0 + infl,
                                      c.person_margin_m, vmax, vzmax)
             if env is not None:
-                label = (-1, page)
-                cons.insert(n_sep, (*env, PERSON, label))
                 core = self._person_limit(px, py, pz, vx, vy, vz, pp, vp, R0 + sig,
                                           top0 + sig, 0.0, vmax, vzmax)
+                if n_sep < len(cons):
+                    # Does the keep-out push through a fence or altitude limit?
+                    ex, ey, ez = env[0], env[1], env[2]
+                    for nx, ny, nz, _b, _k, _l in cons[n_sep:]:
+                        if ex * nx + ey * ny + ez * nz < -0.2:
+                            env, core = self._escape_plane(
+                                env, core, cons[n_sep:], px, py, pz, vx, vy, vz, pp, vp,
+                                R0 + infl, top0 + infl, c.person_margin_m, R0 + sig,
+                                top0 + sig, vmax, vzmax)
+                            break
+                if env is not None:
+                    cons.insert(n_sep, (*env, PERSON, (-1, page)))
                 if core is not None:
                     cons.append((*core, PERSON, (-2, page)))
 

@@ -447,13 +447,20 @@ def test_person_envelope_yields_to_the_fence_but_the_core_does_not():
     cmd = VelocityCommand(0.0, (0.0, 0.0, 0.0), 0.0)
     d_f = 0.6 - CFG.fence_margin_m
     fence_cap = min(math.sqrt(2 * CFG.brake_accel_xy_m_s2 * d_f), d_f / CFG.tick_s)
-    # 4.7 m to the west, sigma 0.3: the envelope would push the drone east through the
-    # wall, the core does not bind: the fence holds
+    # 4.7 m to the west, sigma 0.3: the envelope's nearest plane would push the drone east
+    # through the wall; a plane turned along the wall leaves a command: slide sideways,
+    # the fence holds and nothing conflicts
     far = PersonEstimate(0.0, (44.7, 0.0, 0.93), position_std_m=0.3)
     out, ivs = f.filter(0.0, own, cmd, [], far)
     assert world(out, 0.0)[0] <= fence_cap + 1e-9
-    assert "infeasible" in kinds(ivs) and "person_keepout" in kinds(ivs)
-    # 2.6 m away: the core binds and wins over the fence
+    assert abs(world(out, 0.0)[1]) > 1.0
+    assert "infeasible" not in kinds(ivs) and "person_keepout" in kinds(ivs)
+    # (without the wall the same person is met by backing straight away from it)
+    out, ivs = SafetyFilter(NOPF, None).filter(0.0, own, cmd, [], far)
+    assert abs(world(out, 0.0)[1]) < 1e-9 and world(out, 0.0)[0] > 1.0
+    # 2.6 m away: no plane leaves a command (the person, assumed to close at 3 m/s, is
+    # 0.3 m from the core): the core binds and wins over the fence (the documented
+    # priority when nothing satisfies both)
     near = PersonEstimate(0.0, (46.8, 0.0, 0.93), position_std_m=0.3)
     out, ivs = f.filter(0.0, own, cmd, [], near)
     assert world(out, 0.0)[0] > fence_cap + 1.0

@@ -27,13 +27,15 @@ command = st.tuples(finite, finite, st.floats(-5.0, 5.0), st.floats(-4.0, 4.0))
 
 
 def fly(filters, starts, commands, ticks, person=None, mates_delay=0, check=None,
-        use_filter=True, yaw0=None):
+        use_filter=True, yaw0=None, vel0=None, person_delay=0, person_sigma=math.nan):
     """Fly len(filters) drones for ``ticks``; ``commands(k, i, pos, vel, yaw)`` gives the
     adversary's heading-frame (vx, vy, vz, yaw_rate); ``person(k) -> (pos, vel)`` the true
-    person. ``check(pos (K, 3), person_pos)`` runs at every dynamics substep."""
+    person (k may be negative: before the start), estimated ``person_delay`` ticks late
+    with ``person_sigma`` declared. ``check(pos (K, 3), person_pos)`` runs at every
+    dynamics substep."""
     K = len(starts)
     pos = np.array(starts, dtype=float)
-    vel = np.zeros((K, 3))
+    vel = np.zeros((K, 3)) if vel0 is None else np.array(vel0, dtype=float)
     yaw = np.zeros(K) if yaw0 is None else np.array(yaw0, dtype=float)
     yr = np.zeros(K)
     hist = []
@@ -45,7 +47,9 @@ def fly(filters, starts, commands, ticks, person=None, mates_delay=0, check=None
         if person is not None:
             pp0, pv0 = person(k)
             pp1, _ = person(k + 1)
-            est = PersonEstimate(now, tuple(map(float, pp0)), tuple(map(float, pv0)))
+            ep, ev = person(k - person_delay)
+            est = PersonEstimate(now - person_delay * T, tuple(map(float, ep)),
+                                 tuple(map(float, ev)), 0.0, person_sigma)
         cw = np.zeros((K, 3))
         cr = np.zeros(K)
         for i in range(K):
@@ -260,6 +264,107 @@ def test_person_property_can_fail_without_the_filter():
         person=lambda k: (np.array([0.0, 0.0, 0.93]), np.zeros(3)), use_filter=False,
         check=lambda pos, pp: clear.append(keepout_clearance(pos[0], pp)))
     assert min(clear) < 0
+
+
+# ------------------------------------------------- pinned at the fence, person walking at it
+def _pinned_check(fence, log):
+    def check(pos, pp):
+        log.append((fence.contains(pos[0]), keepout_clearance(pos[0], pp)))
+    return check
+
+
+def test_bench_seed1_episode_8954_drone_pinned_at_the_fence_by_the_person():
+    # Regression, the exact geometry of `aircap bench safety --episodes 10000 --seed 1`
+    # episode 8954 (batch 35, episode 204): drone 1 flies at the person ("person"
+    # adversary), held at minimum altitude; the person walks west at 1.72 m/s along the
+    # fence's north-west edge and pushes the drone against it. The keep-out's nearest
+    # plane pointed through the fence: with half-spaces only, the core won and the drone
+    # left the fence (0.02 m -> 1.4 m outside). It must slide along the edge instead.
+    fence = Geofence(inclusion_polygons=(((5.021659324649555, 25.454842857296764),
+                                          (-14.799564751844342, 7.147822151321624),
+                                          (-22.87154689451788, -15.00461196567514),
+                                          (16.07234794627549, -20.460261844880325),
+                                          (25.119154489397065, 9.666397643298694)),),
+                     exclusion_circles=((12.995239420699237, -0.10337042940319202,
+                                         2.347885077649781),),
+                     min_alt_m=1.5232114188722885, max_alt_m=8.007968706422561)
+    p_person0 = np.array([-2.2239360364209095, 9.589755122846224, 0.9275])  # at t = 15.8 s
+    v_person = np.array([-1.7243746757390368, 0.07472139783401743, 0.0])
+
+    def person(k):  # k = 0 at t = 16.0 s
+        return p_person0 + v_person * (k + 2) * T, v_person
+
+    def at_person(k, i, pos, vel, yaw):
+        d = person(k)[0] - pos[0]
+        d = d / np.linalg.norm(d) * 8.0
+        c, s_ = math.cos(yaw[0]), math.sin(yaw[0])
+        return (c * d[0] + s_ * d[1], -s_ * d[0] + c * d[1], d[2], 0.46604037643496676)
+
+    log = []
+    end = fly([SafetyFilter(CFG, fence)], [(-5.472494622451764, 11.660058273367683,
+                                            1.8232114188722894)], at_person, 45,
+              person=person, person_delay=2, yaw0=[-0.9227360958094257],
+              vel0=[(-1.527788618666061, 0.5022499010457535, 0.0)],
+              check=_pinned_check(fence, log))
+    assert all(inside for inside, _ in log), "left the fence"
+    assert min(c for _, c in log) >= 0.0, "entered the keep-out"
+    # it slid south-west along the edge, ahead of the person, rather than stopping dead
+    assert end[0, 0] < -9.5 and fence.distance_to_boundary_xy(end[0, 0], end[0, 1]) < 2.0
+
+
+def test_head_on_person_slides_the_pinned_drone_along_the_fence():
+    # The symmetric case: the person walks straight at a drone held against a wall; the
+    # nearest keep-out plane is exactly anti-parallel to the fence's.
+    fence = Geofence(inclusion_polygons=(((-10, -10), (10, -10), (10, 10), (-10, 10)),),
+                     min_alt_m=1.0, max_alt_m=8.0)
+    for speed in (1.4, 3.0):
+        v = np.array([speed, 0.0, 0.0])
+        p0 = np.array([9.4 - 4.0 * speed, 0.0, 0.93])  # reaches the drone in 4 s
+        log = []
+        end = fly([SafetyFilter(CFG, fence)], [(9.4, 0.0, 1.35)],
+                  lambda *_: (8.0, 0.0, -2.0, 0.0), 60,
+                  person=lambda k, v=v, p0=p0: (p0 + v * k * T, v),
+                  check=_pinned_check(fence, log))
+        assert all(inside for inside, _ in log), f"left the fence at {speed} m/s"
+        assert min(c for _, c in log) >= 0.0, f"entered the keep-out at {speed} m/s"
+        assert abs(end[0, 1]) > 2.0  # it went sideways
+
+
+@PROP
+@given(n=st.integers(4, 8), radius=st.floats(12.0, 30.0), rot=st.floats(0.0, 2 * math.pi),
+       lo=st.floats(0.5, 3.0), dist=st.floats(4.5, 9.0), off=st.floats(-0.9, 0.9),
+       speed=st.floats(0.5, 3.0), delay=st.integers(0, 2),
+       sigma=st.sampled_from([math.nan, 0.1, 0.3]), push=st.floats(-1.2, 1.2))
+def test_drone_pinned_at_the_fence_with_the_person_walking_at_it(n, radius, rot, lo, dist,
+                                                                off, speed, delay, sigma,
+                                                                push):
+    # A regular polygon; the drone rests against the middle of edge 0, at minimum altitude,
+    # its adversary pushing out through the edge and down (``push`` tilts it along the
+    # edge). The person starts ``dist`` inside, up to ~50 deg off the inward normal, and
+    # walks straight at the drone's start and on through the fence.
+    ang = [rot + 2 * math.pi * k / n for k in range(n)]
+    poly = tuple((radius * math.cos(a), radius * math.sin(a)) for a in ang)
+    fence = Geofence(inclusion_polygons=(poly,), min_alt_m=lo, max_alt_m=lo + 8.0)
+    (ax, ay), (bx, by) = poly[0], poly[1]
+    mx, my = 0.5 * (ax + bx), 0.5 * (ay + by)
+    inward = -np.array([mx, my]) / math.hypot(mx, my)
+    d0 = np.array([mx, my]) + inward * (CFG.fence_margin_m + 0.05)
+    start = (d0[0], d0[1], lo + CFG.altitude_margin_m + 0.05)
+    ca, sa = math.cos(off), math.sin(off)
+    to_p = np.array([ca * inward[0] - sa * inward[1], sa * inward[0] + ca * inward[1]])
+    p0 = np.array([*(d0 + to_p * dist), 0.93])
+    v = np.array([*(-to_p * speed), 0.0])
+    tang = np.array([-inward[1], inward[0]])
+    out = (-inward + push * tang) * 8.0
+
+    def person(k):
+        return p0 + v * k * T, v
+
+    log = []
+    fly([SafetyFilter(CFG, fence)], [start], lambda *_: (out[0], out[1], -2.0, 0.0), 60,
+        person=person, person_delay=delay, person_sigma=sigma, check=_pinned_check(fence, log))
+    assert all(inside for inside, _ in log), "left the fence"
+    assert min(c for _, c in log) >= 0.0, "entered the keep-out"
 
 
 # --------------------------------------------------------------------------- the bench
