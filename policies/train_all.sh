@@ -20,8 +20,8 @@ cd "$(dirname "$0")/.."
 declare -A ARGS=(
   [1.4]="--steps 3000000"
   [2.3]="--steps 1500000 --init-from runs/1.4"
-  [tello-1]="--steps 1000000"
-  [tello-2]="--steps 1500000 --init-from runs/tello-1"
+  [tello-1]="--steps 1000000 --no-bf16"
+  [tello-2]="--steps 1500000 --init-from runs/tello-1 --no-bf16"
   [1.1]="--steps 500000"
   [1.2]="--steps 500000"
   [1.3]="--steps 500000"
@@ -29,7 +29,9 @@ declare -A ARGS=(
   [2.2]="--steps 500000"
   [2.1]="--steps 500000"
 )
+TELLO_NOTE="Trained for the Tello as aircap flies it (task/variants.py TELLO_ACTION, TELLO_DYNAMICS, TELLO_PERSON): |vx|, |vy|, |vz| <= 1 m/s (rc share 100 = tello.max_speed_m_s; SDK 2.0 speed is 10-100 cm/s) and yaw rate <= 1.5 rad/s (the rc scale is 100 deg/s, the default [safety] max_yaw_rate_rad_s of 1.5 rad/s binds first), so the flight app's pre-flight limit check accepts it on a default Tello; dynamics tau 0.3 s, 3 m/s^2 horizontal, 2 m/s^2 vertical (assumed: Ryze publishes none); the person walks |N(0.6, 0.3)| m/s clipped to 0.2-0.8 m/s to goals in +-8 m (the reference person, up to 3 m/s, outruns a 1 m/s drone), and the held-out evaluation trajectories are drawn from that person, so the figures are not comparable with the earlier 5 m/s Tello policies'."
 declare -A NOTES=(
+  [tello-1]="$TELLO_NOTE"
   [1.4]="Trained by \`aircap train --variant 1.4 --steps 3000000 --seed 1 --out runs/v1.4-a --no-progress\` (runs/1.4 links to runs/v1.4-a). It was stopped at update 60 (1,966,080 agent-steps, two thirds of its 3 M learning-rate schedule) to leave CPU time for the other variants; the visibility bar was already met in training at about 0.4 M steps. The command above (a --resume with --steps equal to the checkpoint) only wrote the run summary: it trained nothing more."
 )
 ORDER=(1.4 2.3 tello-1 tello-2 1.1 1.2 1.3 2.4 2.2 2.1)

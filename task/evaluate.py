@@ -54,12 +54,14 @@ def _clean(v):
     return v
 
 
-def _trajectories(trajectory, runs: int):
+def _trajectories(trajectory, runs: int, person=None):
     if trajectory is None or trajectory == "eval-120s" or isinstance(trajectory, str) and \
             trajectory in person_mod.EVALUATION_TRAJECTORIES:
         return person_mod.evaluation_trajectory(trajectory or "eval-120s")
     if trajectory == "heldout":
-        return person_mod.heldout_trajectories(runs)
+        # drawn from the variant's person (the Tello variants' walks slower than the
+        # reference; every other moving-person variant uses the reference config)
+        return person_mod.heldout_trajectories(runs, cfg=person)
     if isinstance(trajectory, person_mod.PersonTrajectory):
         return trajectory
     if isinstance(trajectory, list | tuple):
@@ -75,7 +77,7 @@ def evaluate(policy, cfg: EnvConfig, runs: int = 20, seed: int = 0, trajectory=N
         raise ValueError("evaluate needs an EnvConfig")
     if not (isinstance(runs, int) and runs >= 1):
         raise ValueError(f"runs must be an int >= 1, got {runs!r}")
-    trajs = _trajectories(trajectory, runs)
+    trajs = _trajectories(trajectory, runs, cfg.person)
     t0 = trajs if isinstance(trajs, person_mod.PersonTrajectory) else trajs[0]
     duration = t0.duration_s
     cfg = dataclasses.replace(cfg, episode_s=duration, crash_terminates=False)

@@ -20,8 +20,8 @@ name   drones  velocity  yaw        person              reward (sum of terms, we
 2.3    2       yes       policy     moving              centering + continuous collision + 0.5 mv
 2.4    2       yes       policy     moving              centering + 0.5 multi-view; potential field
                                                         avoidance inside the environment
-tello-1 1      yes       policy     moving              as 1.4, Tello camera (pitch 0), 1.0-2.5 m
-tello-2 2      yes       policy     moving              as 2.3, Tello camera (pitch 0), 1.0-2.5 m
+tello-1 1      yes       policy     slow (hall)         as 1.4; Tello camera, limits, 1.0-2.5 m
+tello-2 2      yes       policy     slow (hall)         as 2.3; Tello camera, limits, 1.0-2.5 m
 ====== ======= ========= ========== =================== ==============================================
 
 The 0.5 and 0.2 factors are the authors' code (reference: triangulation reward
@@ -44,7 +44,11 @@ positive, and the collision terms already penalise the approach. Evaluation sets
 
 Tello variants: the centering gate is scaled to the indoor hall (full reward at 1.5-5 m
 horizontal distance instead of the Firefly's 5-10 m), drones start 3 m from the person at
-1.5 m and stay within |x|, |y| <= 12 m.
+1.5 m and stay within |x|, |y| <= 12 m. Their actions are the Tello link's limits
+(|vx|, |vy|, |vz| <= 1 m/s, yaw rate <= 1.5 rad/s: :data:`TELLO_ACTION`), their dynamics a
+small quad's (:data:`TELLO_DYNAMICS`), and the person walks slowly enough for such a drone
+to follow in a hall (<= 0.8 m/s, goals in [-8, 8]^2 m: :data:`TELLO_PERSON`); the
+held-out evaluation draws its trajectories from the variant's person config.
 """
 
 from __future__ import annotations
@@ -291,29 +295,52 @@ def _jsonable(x):
 
 
 # --------------------------------------------------------------------------- the variants
-def _single(variant, terms, gate=(5.0, 10.0), **kw) -> EnvConfig:
+def _single(variant, terms, gate=(5.0, 10.0), action=None, **kw) -> EnvConfig:
     return EnvConfig(
         variant=variant,
         num_drones=1,
         observation=ObservationSpec(num_drones=1, include_velocity=True),
-        action=ActionSpec(yaw_mode="policy"),
+        action=action or ActionSpec(yaw_mode="policy"),
         rewards=RewardConfig(terms=terms, center_gate_m=gate),
         **kw,
     )
 
 
-def _multi(variant, terms, static=False, k=2, gate=(5.0, 10.0), **kw) -> EnvConfig:
+def _multi(variant, terms, static=False, k=2, gate=(5.0, 10.0), action=None, person=None,
+           **kw) -> EnvConfig:
     return EnvConfig(
         variant=variant,
         num_drones=k,
         observation=ObservationSpec(num_drones=k, include_velocity=not static),
-        action=ActionSpec(yaw_mode="face_person" if static else "policy"),
+        action=action or ActionSpec(yaw_mode="face_person" if static else "policy"),
         rewards=RewardConfig(terms=terms, center_gate_m=gate),
-        person=PersonConfig(static=True) if static else PersonConfig(),
+        person=person or (PersonConfig(static=True) if static else PersonConfig()),
         **kw,
     )
 
 
+# What a Tello flown by aircap allows with the default settings: ``rc`` share 100 is 1.0 m/s
+# on every axis (flight.config.TelloConfig; Tello SDK 2.0 ``speed x`` takes 10..100 cm/s and
+# says nothing of the ``rc`` scale, so the highest documented speed). Yaw: the rc scale is
+# 100 deg/s (1.75 rad/s), but the safety layer's default max_yaw_rate_rad_s (1.5 rad/s,
+# 86 deg/s) clamps first, so 1.5 rad/s: a policy that asks for more than either is refused
+# at pre-flight (aircap.flight.limits), and this one flies with the default [safety].
+TELLO_ACTION = ActionSpec(max_vxy_m_s=1.0, max_vz_m_s=1.0, max_yaw_rate_rad_s=1.5,
+                          yaw_mode="policy")
+# Ryze/DJI publish no acceleration or response figures for the Tello (80 g, 8 m/s top speed
+# in its fast mode); these are assumptions, softer than the Firefly's (0.25 s, 5 and 3
+# m/s^2): the velocity loop behind ``rc`` answers in ~0.3 s, about 17 deg of tilt
+# (3 m/s^2) horizontally, 2 m/s^2 vertically, and the 1.5 rad/s yaw limit reached in ~0.3 s.
+TELLO_DYNAMICS = DynamicsConfig(vel_tau_s=0.3, max_accel_xy_m_s2=3.0, max_accel_z_m_s2=2.0,
+                                yaw_tau_s=0.15, max_yaw_accel_rad_s2=6.0)
+# A person a 1 m/s drone can follow in a mocap hall: speed |N(0.6, 0.3)| m/s clipped to
+# [0.2, 0.8] m/s (a slow, deliberate walk; the reference's 1.15 |N(1.4, 1)| clipped at 3 m/s
+# outruns the drone), with goals in [-8, 8]^2 m so that the person stays >= 4 m inside the
+# drones' 12 m box and a drone can keep its 1.5-5 m viewing distance on every side. The
+# 0.8 m/s cap leaves the drone 0.2 m/s (more on a diagonal: the limit is per axis) to
+# close a gap or circle round while the person walks straight away from it.
+TELLO_PERSON = PersonConfig(arena_half_m=8.0, speed_scale=1.0, speed_mean_m_s=0.6,
+                            speed_std_m_s=0.3, min_speed_m_s=0.2, max_speed_m_s=0.8)
 _TELLO_BOX = dict(
     camera=TELLO,
     altitude_band_m=(1.0, 2.5),
@@ -321,6 +348,9 @@ _TELLO_BOX = dict(
     reset_radius_m=3.0,
     arena_half_m=12.0,
     gate=(1.5, 5.0),
+    action=TELLO_ACTION,
+    person=TELLO_PERSON,
+    dynamics=TELLO_DYNAMICS,
 )
 
 VARIANTS: dict[str, EnvConfig] = {

@@ -55,7 +55,7 @@ def evaluate_variant(policy, variant: str, runs: int = 20, seed: int = 0,
         policy = make_baseline(policy, cfg)
     traj = "heldout"
     if duration_s is not None:
-        traj = person_mod.heldout_trajectories(runs, duration_s=duration_s)
+        traj = person_mod.heldout_trajectories(runs, duration_s=duration_s, cfg=cfg.person)
     res = evaluate(policy, cfg, runs=runs, seed=seed, trajectory=traj, method=name)
     return res.summary
 
