@@ -387,12 +387,32 @@ class BatchedMocapEnv:
         rc = cfg.rewards
         cam = cfg.camera
         joints = np.ascontiguousarray(self.person.joints())  # (N, 14, 3)
+        names = rc.names
+        mo = self._mocap
+        need_single = need_tri = need_mv = fused = False
+        if mo is not None:
+            mcfg = self._mocap_cfg
+            need_single = ("spin" in names or "wspin" in names
+                           or (self.metrics_enabled and k == 1))
+            need_tri = "triangulation" in names
+            need_mv = k > 1 and ("multiview" in names or self.metrics_enabled)
+            fused = mcfg.multiview_mode == "fusion" or not need_mv
+        # The fused MoCap pass projects the joints anyway: it then fills the centering
+        # quantities too, and kern.view skips its own projection.
+        view_in_mocap = self.use_kernels and fused and (need_single or need_tri or need_mv)
         if self.use_kernels:
             kern.view(joints, self.pos, self.yaw, self.person.position, self._r_bc,
                       self._offset, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
                       float(cam.width_px), float(cam.height_px), self._cam_pos, self._r_wc,
                       self._d_px, self._fully, self._partly, self._horiz, self._pdist,
-                      self._d_h, self._d_3)
+                      self._d_h, self._d_3, not view_in_mocap)
+            if view_in_mocap:
+                # before the terms below read them (the MoCap pass needs only the poses)
+                self._err = mo.scene_errors(
+                    mcfg, cam, joints, self._cam_pos, self._r_wc, self.person.yaw,
+                    need_single, need_tri, need_mv, rng=self._rng_noise,
+                    weights=self._weights, out=self._err,
+                    view=(self._d_px, self._fully, self._partly))
             cam_pos, r_wc, d_px, horiz = self._cam_pos, self._r_wc, self._d_px, self._horiz
             fully, partly, person_dist = self._fully.copy(), self._partly.copy(), self._pdist.copy()
             dh, d3 = self._d_h, self._d_3
@@ -416,7 +436,6 @@ class BatchedMocapEnv:
 
         terms: dict[str, np.ndarray] = {}
         total = np.zeros((n, k))
-        names = rc.names
         if "centering" in names:
             terms["centering"] = rw.centering_reward(d_px, horiz, rc)
         if k > 1:
@@ -432,23 +451,15 @@ class BatchedMocapEnv:
             sep = np.full(n, np.inf)
 
         mpe = np.full(n, np.nan)
-        mo = self._mocap
         if mo is not None:
-            rng, mcfg = self._rng_noise, self._mocap_cfg
+            rng = self._rng_noise
             pyaw = self.person.yaw
-            need_single = ("spin" in names or "wspin" in names
-                           or (self.metrics_enabled and k == 1))
-            need_tri = "triangulation" in names
-            need_mv = k > 1 and ("multiview" in names or self.metrics_enabled)
-            fused = mcfg.multiview_mode == "fusion" or not need_mv
             if fused and (need_single or need_tri or need_mv):
-                # One pass over the views (mocap.scene_errors, noise drawn view by view);
-                # the numpy path draws the same numbers into arrays and replays them
-                # through the separate reference functions.
+                # One pass over the views (mocap.scene_errors, noise drawn view by view,
+                # run above); the numpy path draws the same numbers into arrays and replays
+                # them through the separate reference functions.
                 if self.use_kernels:
-                    e = self._err = mo.scene_errors(
-                        mcfg, cam, joints, cam_pos, r_wc, pyaw, need_single, need_tri, need_mv,
-                        rng=rng, weights=self._weights, out=self._err)
+                    e = self._err
                 else:
                     if self._noise is None:
                         self._noise = mo.SceneNoise(n, k)

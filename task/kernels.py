@@ -138,7 +138,7 @@ def integrate(pos, vel, yaw, yaw_rate, cmd, yaw_cmd, step_dt, substeps, vel_tau,
 
 @njit(cache=True)
 def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
-         cam_pos, r_wc, d_px, fully, partly, horiz, person_dist, d_h, d_3):
+         cam_pos, r_wc, d_px, fully, partly, horiz, person_dist, d_h, d_3, project=True):
     """Camera poses, projection of the joints, centering error, in-view flags, distances.
 
     joints (N, J, 3); pos (N, K, 3); yaw (N, K); person_pos (N, 3); r_bc (3, 3) camera ->
@@ -146,6 +146,9 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
     centre to image centre (NaN if a joint is behind the camera), fully / partly (N, K),
     horiz (N, K) horizontal drone-person (pelvis point) distance, person_dist (N,) nearest
     drone-joint 3-D distance, d_h / d_3 (N, K, K) horizontal / 3-D inter-drone distances.
+    ``project=False`` skips the projection (d_px, fully, partly are not written): the
+    environment does that when ``mocap.scene_errors`` projects the joints anyway and fills
+    them (the same formulas; tests/test_env_kernels.py).
     """
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
@@ -174,18 +177,20 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
             behind = False
             n_in = 0
             for j in range(n_j):
-                qx = joints[n, j, 0] - cpx
-                qy = joints[n, j, 1] - cpy
-                qz = joints[n, j, 2] - cpz
-                xc = r_wc[n, k, 0, 0] * qx + r_wc[n, k, 1, 0] * qy + r_wc[n, k, 2, 0] * qz
-                yc = r_wc[n, k, 0, 1] * qx + r_wc[n, k, 1, 1] * qy + r_wc[n, k, 2, 1] * qz
-                zc = r_wc[n, k, 0, 2] * qx + r_wc[n, k, 1, 2] * qy + r_wc[n, k, 2, 2] * qz
                 dx = joints[n, j, 0] - pos[n, k, 0]
                 dy = joints[n, j, 1] - pos[n, k, 1]
                 dz = joints[n, j, 2] - pos[n, k, 2]
                 dd = dx * dx + dy * dy + dz * dz  # squared; the root is taken once below
                 if dd < pd:
                     pd = dd
+                if not project:
+                    continue
+                qx = joints[n, j, 0] - cpx
+                qy = joints[n, j, 1] - cpy
+                qz = joints[n, j, 2] - cpz
+                xc = r_wc[n, k, 0, 0] * qx + r_wc[n, k, 1, 0] * qy + r_wc[n, k, 2, 0] * qz
+                yc = r_wc[n, k, 0, 1] * qx + r_wc[n, k, 1, 1] * qy + r_wc[n, k, 2, 1] * qz
+                zc = r_wc[n, k, 0, 2] * qx + r_wc[n, k, 1, 2] * qy + r_wc[n, k, 2, 2] * qz
                 if zc > 1e-9:
                     iz = 1.0 / zc
                     u = fx * xc * iz + cx
@@ -198,12 +203,13 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
                         n_in += 1
                 else:
                     behind = True
-            if behind:
-                d_px[n, k] = np.nan
-            else:
-                d_px[n, k] = math.hypot(0.5 * (u0 + u1) - 0.5 * w, 0.5 * (v0 + v1) - 0.5 * h)
-            fully[n, k] = n_in == n_j
-            partly[n, k] = n_in > 0
+            if project:
+                if behind:
+                    d_px[n, k] = np.nan
+                else:
+                    d_px[n, k] = math.hypot(0.5 * (u0 + u1) - 0.5 * w, 0.5 * (v0 + v1) - 0.5 * h)
+                fully[n, k] = n_in == n_j
+                partly[n, k] = n_in > 0
             horiz[n, k] = math.hypot(person_pos[n, 0] - pos[n, k, 0],
                                      person_pos[n, 1] - pos[n, k, 1])
             for m in range(k_n):

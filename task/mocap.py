@@ -517,58 +517,85 @@ def _params(cfg: MocapModelConfig, camera: CameraConfig) -> np.ndarray:
     ], dtype=np.float64)
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
 def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl):
     """Geometry of view (n, k); per-joint outputs into the (J, .) scratch arrays.
 
-    Returns (detected, height_px, trunc, cos_v, sin_v, range_m, ray_x, ray_y, ray_z)."""
+    Returns (detected, height_px, trunc, cos_v, sin_v, range_m, ray_x, ray_y, ray_z,
+    n_view, d_px): the last two are the environment's centering quantities, as
+    ``kernels.view`` computes them (joints in the image counted without the near limit;
+    box centre to image centre, NaN if a joint is behind the camera).
+    The rotation, the camera position and the constants are read into locals once per view
+    (the stores into the scratch arrays could alias them, so the compiler would reload them
+    for every joint), and the joint box is taken in the projection loop: the same
+    operations in the same order as before, so the same numbers bit for bit."""
     nj = joints.shape[1]
     cxw, cyw, czw = cam_pos[n, k, 0], cam_pos[n, k, 1], cam_pos[n, k, 2]
+    r00, r01, r02 = R[n, k, 0, 0], R[n, k, 0, 1], R[n, k, 0, 2]
+    r10, r11, r12 = R[n, k, 1, 0], R[n, k, 1, 1], R[n, k, 1, 2]
+    r20, r21, r22 = R[n, k, 2, 0], R[n, k, 2, 1], R[n, k, 2, 2]
+    fx, fy, cx, cy = P[_FX], P[_FY], P[_CX], P[_CY]
+    near, wpx, hpx = P[_NEAR], P[_W], P[_H]
     front = True
+    behind = False
     n_in = 0
+    n_view = 0
+    u0 = np.inf
+    u1 = -np.inf
+    v0 = np.inf
+    v1 = -np.inf
+    z_root = 0.0
     for j in range(nj):
         px = joints[n, j, 0] - cxw
         py = joints[n, j, 1] - cyw
         pz = joints[n, j, 2] - czw
-        xc = px * R[n, k, 0, 0] + py * R[n, k, 1, 0] + pz * R[n, k, 2, 0]
-        yc = px * R[n, k, 0, 1] + py * R[n, k, 1, 1] + pz * R[n, k, 2, 1]
-        zc = px * R[n, k, 0, 2] + py * R[n, k, 1, 2] + pz * R[n, k, 2, 2]
+        xc = px * r00 + py * r10 + pz * r20
+        yc = px * r01 + py * r11 + pz * r21
+        zc = px * r02 + py * r12 + pz * r22
         z[j] = zc
+        if j == 0:
+            z_root = zc
+        in_img = False
         if zc > 1e-9:
             # one division per joint (x * (1 / z) differs from numpy's x / z by rounding)
             iz = 1.0 / zc
-            u = P[_FX] * xc * iz + P[_CX]
-            v = P[_FY] * yc * iz + P[_CY]
+            u = fx * xc * iz + cx
+            v = fy * yc * iz + cy
+            u0 = min(u0, u)
+            u1 = max(u1, u)
+            v0 = min(v0, v)
+            v1 = max(v1, v)
+            in_img = u >= 0.0 and u <= wpx and v >= 0.0 and v <= hpx
+            if in_img:
+                n_view += 1
         else:
             u = np.nan
             v = np.nan
+            behind = True
         uv[j, 0] = u
         uv[j, 1] = v
-        ok = zc > P[_NEAR] and u >= 0.0 and u <= P[_W] and v >= 0.0 and v <= P[_H]
+        if zc > near:
+            ok = in_img
+        else:
+            ok = False
+            front = False
         inimg[j] = ok
         if ok:
             n_in += 1
-        if not zc > P[_NEAR]:
-            front = False
-    if front:
-        height = P[_FY] * body_m / z[0]
-        u0 = uv[0, 0]
-        u1 = u0
-        v0 = uv[0, 1]
-        v1 = v0
-        for j in range(1, nj):
-            u0 = min(u0, uv[j, 0])
-            u1 = max(u1, uv[j, 0])
-            v0 = min(v0, uv[j, 1])
-            v1 = max(v1, uv[j, 1])
+    if behind:
+        d_px = np.nan
+    else:
+        d_px = math.hypot(0.5 * (u0 + u1) - 0.5 * wpx, 0.5 * (v0 + v1) - 0.5 * hpx)
+    if front:  # (then the box holds every joint)
+        height = fy * body_m / z_root
         pad = P[_PAD] * max(v1 - v0, u1 - u0)
         u0 -= pad
         u1 += pad
         v0 -= pad
         v1 += pad
         area = max((u1 - u0) * (v1 - v0), 1e-9)
-        inside = (max(min(u1, P[_W]) - max(u0, 0.0), 0.0)
-                  * max(min(v1, P[_H]) - max(v0, 0.0), 0.0))
+        inside = (max(min(u1, wpx) - max(u0, 0.0), 0.0)
+                  * max(min(v1, hpx) - max(v0, 0.0), 0.0))
         trunc = min(max(1.0 - inside / area, 0.0), 1.0)
     else:
         height = 0.0
@@ -587,29 +614,31 @@ def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide
         cos_v = cyaw
         sin_v = -syaw
     steep = np.arctan2(dz, dh) >= P[_HEL]
-    inv_span = 1.0 / (P[_HHI] - P[_HLO])
+    hlo = P[_HLO]
+    inv_span = 1.0 / (P[_HHI] - hlo)
     for j in range(nj):
         s = cos_v * _N_FWD_K[j] + sin_v * _N_LEFT_K[j]
-        t = min(max((-s - P[_HLO]) * inv_span, 0.0), 1.0)
+        t = min(max((-s - hlo) * inv_span, 0.0), 1.0)
         phide[j] = 0.0 if steep else t * t * (3.0 - 2.0 * t)
         o = min(max(-s, 0.0), 1.0)
         occl[j] = o * o
     inv = 1.0 / max(rng_m, 1e-12)
-    return detected, height, trunc, cos_v, sin_v, rng_m, -dx * inv, -dy * inv, -dz * inv
+    return (detected, height, trunc, cos_v, sin_v, rng_m, -dx * inv, -dy * inv, -dz * inv,
+            n_view, d_px)
 
 
 _N_FWD_K = _N_FWD.copy()
 _N_LEFT_K = _N_LEFT.copy()
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
 def _k_sigma_base(P, height, trunc, cos_v):
     s = max(height, 1e-6)
     base = P[_PXF] * (1.0 + (P[_PXS] / s) ** 2)
     return base * (1.0 + P[_PXT] * trunc) * (1.0 + P[_PXB] * 0.5 * (1.0 - cos_v))
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
 def _k_body_m(joints, n, pad):
     zmin = joints[n, 0, 2]
     zmax = zmin
@@ -633,7 +662,7 @@ def _k_detect(P, joints, cam_pos, R, yaw, noise, u01, uv_out, vis_out):
         cyaw = np.cos(yaw[n])
         syaw = np.sin(yaw[n])
         for k in range(kk):
-            det, height, trunc, cos_v, _, _, _, _, _ = _k_view(
+            det, height, trunc, cos_v, _, _, _, _, _, _, _ = _k_view(
                 P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
             base = _k_sigma_base(P, height, trunc, cos_v)
             for j in range(nj):
@@ -662,7 +691,7 @@ def _k_single(P, joints, cam_pos, R, yaw, z_root, z_art, est, valid, sp, sq, ray
         cyaw = np.cos(yaw[n])
         syaw = np.sin(yaw[n])
         for k in range(kk):
-            det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz = _k_view(
+            det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
                 P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
             ray[n, k, 0] = rx
             ray[n, k, 1] = ry
@@ -1102,10 +1131,10 @@ def multiview_numpy(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos
 # fixed count per view whatever the data. ``SceneNoise.draw`` draws the same numbers into
 # arrays, which ``scene_errors`` also accepts and ``scene_errors_reference`` replays
 # through the separate functions: tests/test_mocap.py checks all three agree.
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract", "arcp"})
 def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_tri, do_mv,
                     src, rng, st, sv_root, sv_art, det_noise, det_u01, mv_root, mv_art,
-                    sv_j, sv_w, tri_j, mv_j, mv_w):
+                    sv_j, sv_w, tri_j, mv_j, mv_w, do_view, vw_dpx, vw_fully, vw_partly):
     nn, kk = cam_pos.shape[0], cam_pos.shape[1]
     nj = joints.shape[1]
     # this view's noise: drawn here (src: a Generator or an SFC64 state) or copied from the
@@ -1169,8 +1198,12 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                     for j in range(nj):
                         for c in range(3):
                             m_nz[3 + 3 * j + c] = mv_art[n, k, j, c]
-            det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz = _k_view(
+            det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
                 P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
+            if do_view:  # kernels.view's projection outputs (the environment skips its own)
+                vw_dpx[n, k] = d_pxv
+                vw_fully[n, k] = n_view == nj
+                vw_partly[n, k] = n_view > 0
             ray[k, 0] = rx
             ray[k, 1] = ry
             ray[k, 2] = rz
@@ -1405,7 +1438,7 @@ class _Replay:
 def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r_world_cam,
                  person_yaw, single: bool, tri: bool, multi: bool,
                  rng: np.random.Generator | None = None, noise: SceneNoise | None = None,
-                 weights=None, out: dict | None = None) -> dict:
+                 weights=None, out: dict | None = None, view=None) -> dict:
     """MoCap errors of one step, in one pass over the views (see the comment above).
 
     ``single``: per-view single-view errors "sv_dj", "sv_dw" (N, K) (d_J, d_W of
@@ -1416,6 +1449,9 @@ def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r
     gives the same numbers): exactly one of the two. d_W uses ``weights`` (default
     JOINT_WEIGHTS). ``out``: the dict of an earlier call with the same N, K, written into
     again (no allocations); keys of pieces not requested are left as they were.
+    ``view``: (d_px, fully, partly), (N, K) float64 / bool / bool arrays filled in place
+    with the centering quantities of ``aircap.task.kernels.view`` from this pass's
+    projection (the environment then runs that kernel with ``project=False``).
     """
     if multi and cfg.multiview_mode != "fusion":
         raise ValueError("scene_errors: multi-view needs multiview_mode 'fusion'")
@@ -1431,13 +1467,21 @@ def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r
         out = {"sv_dj": np.full((n, k), np.nan), "sv_dw": np.full((n, k), np.nan),
                "tri_dj": np.full(n, np.nan), "mv_dj": np.full(n, np.nan),
                "mv_dw": np.full(n, np.nan)}
+    if view is None:
+        vw = _NO_VIEW
+    else:
+        vw = tuple(view)
+        for a, dt in zip(vw, (np.float64, np.bool_, np.bool_), strict=True):
+            if a.shape != (n, k) or a.dtype != dt or not a.flags.c_contiguous:
+                raise ValueError(f"scene_errors: view arrays must be C-contiguous ({n}, {k}) "
+                                 "float64, bool, bool")
     d = _DrawSource(rng)
     _k_scene_errors(_params(cfg, camera), _c(joints), _c(cam_pos), _c(r), _c(yaw), _c(w),
                     MISSING_JOINT_ERROR_M, float(cfg.tri_min_conditioning), bool(single),
                     bool(tri), bool(multi), d.src, d.kernel_rng, d.state,
                     src.sv_root, src.sv_art, src.det_noise, src.det_u01, src.mv_root,
                     src.mv_art, out["sv_dj"], out["sv_dw"], out["tri_dj"], out["mv_dj"],
-                    out["mv_dw"])
+                    out["mv_dw"], view is not None, vw[0], vw[1], vw[2])
     d.done()
     return out
 
@@ -1445,6 +1489,7 @@ def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r
 _EMPTY_NOISE = SceneNoise(0, 0)
 _NO_RNG = np.random.default_rng(0)  # a placeholder argument: never drawn from
 _NO_STATE = np.zeros(4, dtype=np.uint64)  # likewise
+_NO_VIEW = (np.zeros((0, 0)), np.zeros((0, 0), dtype=bool), np.zeros((0, 0), dtype=bool))
 
 
 def scene_errors_reference(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos,

@@ -112,6 +112,51 @@ def test_view_matches_camera_model(cam):
     np.testing.assert_allclose(out["d_h"], np.hypot(diff[..., 0], diff[..., 1]), atol=1e-12)
 
 
+@pytest.mark.parametrize("cam", [FIREFLY, TELLO], ids=["firefly", "tello"])
+def test_view_from_the_mocap_pass_matches_camera_model(cam):
+    """kern.view(project=False) + mocap.scene_errors(view=...) (the environment's fused
+    path) give the camera model's centering quantities, like kern.view alone."""
+    rng = np.random.default_rng(3)
+    n, k = 60, 2
+    person = PersonBatch(PersonConfig(), n, np.random.default_rng(4))
+    for _ in range(50):
+        person.step(0.1)
+    joints = np.ascontiguousarray(person.joints())
+    ang = rng.uniform(-np.pi, np.pi, (n, k))
+    rad = rng.uniform(0.5, 15, (n, k))
+    pos = np.stack([person.position[:, None, 0] + rad * np.cos(ang),
+                    person.position[:, None, 1] + rad * np.sin(ang),
+                    rng.uniform(0.3, 9, (n, k))], -1)
+    yaw = ang + np.pi + rng.uniform(-2.0, 2.0, (n, k))
+    out = dict(cam_pos=np.zeros((n, k, 3)), r_wc=np.zeros((n, k, 3, 3)),
+               d_px=np.full((n, k), -1.0), fully=np.zeros((n, k), bool),
+               partly=np.zeros((n, k), bool), horiz=np.zeros((n, k)), pdist=np.zeros(n),
+               d_h=np.zeros((n, k, k)), d_3=np.zeros((n, k, k)))
+    kern.view(joints, pos, yaw, person.position, np.ascontiguousarray(cam.r_body_cam),
+              np.array(cam.offset_flu_m), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
+              float(cam.width_px), float(cam.height_px), *out.values(), False)
+    assert (out["d_px"] == -1.0).all()  # not projected
+    cp, r = cam.pose_world(pos, yaw)
+    np.testing.assert_allclose(out["cam_pos"], cp, atol=1e-12)
+    dj = np.linalg.norm(joints[:, None] - pos[:, :, None], axis=-1).min(axis=(1, 2))
+    np.testing.assert_allclose(out["pdist"], dj, rtol=1e-12)
+    mocap.scene_errors(mocap.MocapModelConfig(), cam, joints, out["cam_pos"], out["r_wc"],
+                       person.yaw, False, True, True, rng=np.random.default_rng(0),
+                       view=(out["d_px"], out["fully"], out["partly"]))
+    box, fully, partly = cam.bounding_box(joints[:, None], cp, r)
+    centre = 0.5 * (box[..., :2] + box[..., 2:])
+    d_px = np.hypot(centre[..., 0] - cam.width_px / 2, centre[..., 1] - cam.height_px / 2)
+    np.testing.assert_allclose(out["d_px"], d_px, rtol=1e-9, equal_nan=True)
+    assert np.isnan(d_px).any() and np.isfinite(d_px).any()  # a joint behind, and not
+    assert np.array_equal(out["fully"], fully) and np.array_equal(out["partly"], partly)
+    assert fully.any() and (~partly).any() and (partly & ~fully).any()
+    with pytest.raises(ValueError):  # the view arrays are written in place: exact types
+        mocap.scene_errors(mocap.MocapModelConfig(), cam, joints, out["cam_pos"],
+                           out["r_wc"], person.yaw, False, True, True,
+                           rng=np.random.default_rng(0),
+                           view=(out["d_px"], out["fully"].astype(float), out["partly"]))
+
+
 def test_joint_errors_match_mocap():
     rng = np.random.default_rng(3)
     truth = rng.normal(size=(20, 14, 3))
