@@ -53,6 +53,10 @@ _isfinite = math.isfinite
 # rotations about the vertical and tilts up, as (cos, sin).
 _ROTATIONS = tuple((math.cos(s * math.radians(a)), math.sin(s * math.radians(a)))
                    for a in (20.0, 40.0, 60.0, 75.0) for s in (1.0, -1.0))
+# Below this slack (m/s) of the nearest keep-out plane against the fence, other planes are
+# tried: early enough that a pinned vehicle starts sliding while it still can (tests: the
+# pinned-at-the-fence property and the seed 1 episode 8954 regression).
+_ESCAPE_SLACK_M_S = 2.0
 _TILTS = tuple((math.cos(math.radians(a)), math.sin(math.radians(a)))
                for a in (30.0, 60.0, 90.0))
 
@@ -728,15 +732,28 @@ class SafetyFilter:
                 core = self._person_limit(px, py, pz, vx, vy, vz, pp, vp, R0 + sig,
                                           top0 + sig, 0.0, vmax, vzmax)
                 if n_sep < len(cons):
-                    # Does the keep-out push through a fence or altitude limit?
-                    ex, ey, ez = env[0], env[1], env[2]
-                    for nx, ny, nz, _b, _k, _l in cons[n_sep:]:
-                        if ex * nx + ey * ny + ez * nz < -0.2:
-                            env, core = self._escape_plane(
-                                env, core, cons[n_sep:], px, py, pz, vx, vy, vz, pp, vp,
-                                R0 + infl, top0 + infl, c.person_margin_m, R0 + sig,
-                                top0 + sig, vmax, vzmax)
-                            break
+                    # Does the keep-out push through a fence or altitude limit? A cheap
+                    # upper bound of the envelope's slack (the most e.u a command can
+                    # reach, each fence half-plane taken alone, minus the bound): only when
+                    # it runs low is a better plane looked for (_escape_plane).
+                    ex, ey, ez, be = env
+                    axy = math.hypot(ex, ey)
+                    reach_xy = vmax * axy
+                    hi_z = vzmax
+                    for nx, ny, nz, b, _k, _l in cons[n_sep:]:
+                        if nz == 0.0:
+                            d = ex * nx + ey * ny
+                            if vmax * d < b * axy and -vmax < b < vmax:
+                                r = b * d + _sqrt(vmax * vmax - b * b) * abs(ex * ny - ey * nx)
+                                if r < reach_xy:
+                                    reach_xy = r
+                        elif nz < 0.0 and -b < hi_z:
+                            hi_z = -b
+                    if reach_xy + ez * hi_z - be < _ESCAPE_SLACK_M_S:
+                        env, core = self._escape_plane(
+                            env, core, cons[n_sep:], px, py, pz, vx, vy, vz, pp, vp,
+                            R0 + infl, top0 + infl, c.person_margin_m, R0 + sig,
+                            top0 + sig, vmax, vzmax)
                 if env is not None:
                     cons.insert(n_sep, (*env, PERSON, (-1, page)))
                 if core is not None:
