@@ -211,6 +211,11 @@ class PersonKalman:
     def initialised(self) -> bool:
         return self._x is not None
 
+    @property
+    def last_update_s(self) -> float:
+        """Time of the newest accepted measurement (-inf before the first)."""
+        return self._last_accept
+
     def is_lost(self, now: float) -> bool:
         if self._x is None:
             return True

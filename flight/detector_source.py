@@ -70,9 +70,19 @@ class DetectorConfig:
     # arrival - frame_latency_s; "arrival": always arrival - frame_latency_s.
     frame_stamps: str = "auto"
     pose_history_s: float = 3.0
-    # No accepted measurement (own or a teammate's) for this long -> lost; the filter coasts
-    # on its constant-velocity prediction until then.
+    # No accepted measurement (own or a teammate's) for lost_after_s: the filter has coasted
+    # on its constant-velocity prediction so far and goes on coasting, up to max_coast_s,
+    # only while the prediction's spread (coast_sigma x its horizontal std) stays inside the
+    # camera's half field of view at the drone's range to it, i.e. while flying on the
+    # prediction still keeps the person in the frame; then lost. With two drones on the
+    # person's sides (side-on views show no chest or back marker), gaps of 2-5 s are common.
     lost_after_s: float = 2.0
+    max_coast_s: float = 6.0
+    coast_sigma: float = 1.5
+    # The filter's white-acceleration density, (m/s^2)^2/Hz: 0.5 follows a walker's turns at
+    # goals within a few frames and lets the prediction's spread grow ~1.6 m in 2 s (2.0, the
+    # tracker's default, doubles that and makes any coasting beyond 2 s impossible).
+    accel_psd: float = 0.5
     # Pointing uncertainty of a frame's pose (attitude telemetry interpolated to the frame's
     # time), rad: widens each measurement so that the filter averages pose jitter instead of
     # following it. 0.02 with capture stamps; ~0.05 for arrival-stamped streams whose
@@ -91,10 +101,13 @@ class DetectorConfig:
                              f"{self.camera_model!r}")
         if self.kind == "onnx" and not self.model:
             raise ValueError("detector.model must name an ONNX file when detector.kind = 'onnx'")
-        for n in ("marker_length_m", "rate_hz", "pose_history_s", "lost_after_s"):
+        for n in ("marker_length_m", "rate_hz", "pose_history_s", "lost_after_s", "max_coast_s",
+                  "coast_sigma", "accel_psd"):
             v = getattr(self, n)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"detector.{n} must be a finite number > 0, got {v!r}")
+        if self.max_coast_s < self.lost_after_s:
+            raise ValueError("detector.max_coast_s must be >= detector.lost_after_s")
         if not (math.isfinite(self.pointing_std_rad) and 0 <= self.pointing_std_rad < 0.5):
             raise ValueError("detector.pointing_std_rad must be in [0, 0.5) rad")
         if not (math.isfinite(self.frame_latency_s) and 0 <= self.frame_latency_s < 2.0):
@@ -147,6 +160,10 @@ class PoseHistory:
             self._t.popleft()
             self._p.popleft()
 
+    def latest(self):
+        """The newest (position, yaw, roll, pitch), or None."""
+        return self._p[-1] if self._p else None
+
     def at(self, t: float):
         """(position (3,), yaw, roll, pitch) at ``t``, or None outside the history."""
         if not self._t or not math.isfinite(t):
@@ -196,12 +213,18 @@ class DetectorCore:
                                       left_marker_ids=tuple(cfg.left_marker_ids),
                                       right_marker_ids=tuple(cfg.right_marker_ids),
                                       pointing_std_rad=cfg.pointing_std_rad),
-            kalman=KalmanConfig(lost_after_s=cfg.lost_after_s), share_measurements=cfg.share)
+            kalman=KalmanConfig(accel_psd=cfg.accel_psd, lost_after_s=cfg.max_coast_s),
+            share_measurements=cfg.share)
         self.tracker = PersonTracker(drone_id, cfg.camera_config, tc)
         self.poses = PoseHistory(cfg.pose_history_s)
         self._lock = threading.Lock()
         self.counters = {"frames": 0, "bad_frames": 0, "no_pose": 0, "empty": 0,
-                         "detected": 0, "detector_errors": 0, "stamped": 0, "foreign_stamps": 0}
+                         "detected": 0, "detector_errors": 0, "stamped": 0, "foreign_stamps": 0,
+                         "coasted": 0, "coast_lost": 0}
+        cam = cfg.camera_config
+        # the smaller half field of view (the Firefly's vertical 20 deg): the frame's margin
+        self._tan_half_fov = min(cam.width_px / (2 * cam.fx_px), cam.height_px / (2 * cam.fy_px))
+        self._coasting = False
         self.stamp_ages: deque[float] = deque(maxlen=4096)  # pickup - capture (s), stamped
         self.last_error = ""
 
@@ -265,8 +288,23 @@ class DetectorCore:
             return self.tracker.drain_outbox()
 
     def estimate(self, now: float) -> PersonEstimate | None:
+        """The person at ``now``, None while lost (see ``DetectorConfig.lost_after_s``)."""
         with self._lock:
-            return self.tracker.estimate(now)
+            e = self.tracker.estimate(now)
+            if e is None or now - self.tracker.kf.last_update_s <= self.cfg.lost_after_s:
+                self._coasting = False
+                return e
+            pose = self.poses.latest()
+            keep = False
+            if pose is not None and math.isfinite(e.position_std_m):
+                r = float(np.linalg.norm(np.asarray(e.position_enu_m) - pose[0]))
+                keep = self.cfg.coast_sigma * e.position_std_m <= r * self._tan_half_fov
+            if keep and not self._coasting:
+                self.counters["coasted"] += 1  # a gap coasted through beyond lost_after_s
+            elif self._coasting and not keep:
+                self.counters["coast_lost"] += 1  # ... that ended lost
+            self._coasting = keep
+            return e if keep else None
 
 
 class DetectorPersonSource:
@@ -420,7 +458,8 @@ class DetectorPersonSource:
     def counters(self) -> dict:
         out = {}
         for d, c in self.cores.items():
-            out[d] = {**c.counters, **c.tracker.counters}
+            out[d] = {**c.counters, **c.tracker.counters,
+                      **{f"kf_{k}": v for k, v in c.tracker.kf.counters.items()}}
             if c.stamp_ages:
                 out[d]["stamp_age_ms_p50"] = round(float(np.median(c.stamp_ages)) * 1e3, 1)
         return out
