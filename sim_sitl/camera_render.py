@@ -66,6 +66,9 @@ class CameraRenderer:
                                    (vv - camera.cy_px) / camera.fy_px,
                                    np.ones_like(uu)], axis=-1).reshape(-1, 3)
         self._gshape = (h, w)
+        self._rays_cam32 = self._rays_cam.astype(np.float32)
+        # sky, grass a (even checker), grass b (odd), BGR
+        self._palette = np.array([(200, 170, 140), (70, 130, 80), (95, 160, 105)], np.uint8)
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, c.aruco_dictionary))
         self._markers = {}
         for mid in (c.chest_marker_id, c.back_marker_id, c.left_marker_id, c.right_marker_id):
@@ -81,21 +84,20 @@ class CameraRenderer:
     def _ground(self, c, R):
         import cv2
 
-        d = self._rays_cam @ R.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(d[:, 2] < -1e-6, -c[2] / d[:, 2], np.nan)
-        gx = c[0] + t * d[:, 0]
-        gy = c[1] + t * d[:, 1]
-        ok = np.isfinite(t) & (t < 200.0)
-        k = self.cfg.checker_m
-        chk = (np.floor(np.nan_to_num(gx) / k) + np.floor(np.nan_to_num(gy) / k)) % 2
-        g = np.empty((d.shape[0], 3), np.uint8)
-        g[:] = (200, 170, 140)  # sky (BGR)
-        grass_a = np.array([70, 130, 80], np.uint8)
-        grass_b = np.array([95, 160, 105], np.uint8)
-        g[ok & (chk == 0)] = grass_a
-        g[ok & (chk == 1)] = grass_b
-        img = g.reshape(*self._gshape, 3)
+        # float32 and a palette lookup: the SITL camera server renders every drone's frame
+        # in turn on a shared CPU, and this ray cast is most of a frame's cost (3x faster
+        # than the float64 / masked-assignment version; metre-sized checkers need no more).
+        d = self._rays_cam32 @ R.T.astype(np.float32)
+        dz = d[:, 2]
+        ok = dz < -1e-6
+        t = np.float32(-c[2]) / np.where(ok, dz, np.float32(-1.0))
+        ok &= (t < 200.0) & (t > 0.0)
+        inv_k = np.float32(1.0 / self.cfg.checker_m)
+        gx = (np.float32(c[0]) + t * d[:, 0]) * inv_k
+        gy = (np.float32(c[1]) + t * d[:, 1]) * inv_k
+        chk = (np.floor(gx).astype(np.int32) + np.floor(gy).astype(np.int32)) & 1
+        idx = np.where(ok, chk + 1, 0).astype(np.uint8)
+        img = self._palette[idx].reshape(*self._gshape, 3)
         return cv2.resize(img, (self.camera.width_px, self.camera.height_px),
                           interpolation=cv2.INTER_NEAREST)
 

@@ -16,7 +16,8 @@ sample (the drones' poses brought to that instant along their velocity when thei
 is a tick apart), and each MJPEG part carries that instant as ``X-Timestamp`` (simulated
 seconds, the clock ``aircap fly`` runs on under the SITL with ``flight.clock = "sim"``), so
 the flight side looks up its pose at the capture time whatever the render (~20-150 ms for a
-2040 x 1086 Firefly frame on a loaded 2-core box, ``--stats``: ``render_ms``), JPEG,
+2040 x 1086 Firefly frame on a loaded 2-core box; ``--stats``: ``render_ms``, all drones'
+frames of one instant rendered in parallel), JPEG,
 loopback and decode took. A reader that drops part headers (OpenCV) falls back to the
 arrival time minus ``detector.frame_latency_s``.
 
@@ -139,13 +140,16 @@ async def serve(scene: CameraScene, camera, rate_hz: float, port: int, mocap_bin
             if ss is None:
                 continue
             t_frame, (J, pyaw, poses) = ss
-            for k, pose in enumerate(poses):
-                if pose is None:
-                    continue
-                w0 = time.perf_counter()
-                img = await loop.run_in_executor(None, renderers[k].render, pose[0], pose[1], J,
-                                                 pyaw, pose[2], pose[3])
+            # every drone's frame of this instant at once (worker threads: OpenCV and numpy
+            # release the GIL), so the last camera's frame is not a render or two late
+            ks = [k for k, pose in enumerate(poses) if pose is not None]
+            w0 = time.perf_counter()
+            imgs = await asyncio.gather(*(
+                loop.run_in_executor(None, renderers[k].render, poses[k][0], poses[k][1], J,
+                                     pyaw, poses[k][2], poses[k][3]) for k in ks))
+            if ks:
                 stats["render_ms"].append((time.perf_counter() - w0) * 1e3)
+            for k, img in zip(ks, imgs):
                 srv.publish(k, img, t_frame)
                 stats["frames"] += 1
     finally:
