@@ -186,6 +186,7 @@ class ParamSpec:
     default: float
     lo: float
     hi: float
+    mav_type: int = 0  # MAV_PARAM_TYPE on the wire; 0: INT32 when is_int, else REAL32
 
 
 # PX4 defaults (parameter reference, v1.14).
@@ -255,16 +256,21 @@ class Px4Config:
     takeoff_tolerance_m: float = 0.25
     max_steps_per_call: int = 120_000  # bounds one step() call (1000 s at 120 Hz)
 
+    def _param_table(self) -> dict:
+        """Known parameters by name (a subclass for another autopilot names its own)."""
+        return _PARAM_BY_NAME
+
     def __post_init__(self):
         if not (math.isfinite(self.physics_dt_s) and 1e-4 <= self.physics_dt_s <= 0.1):
             raise ValueError("Px4Config.physics_dt_s must be in [1e-4, 0.1] s")
+        table = self._param_table()
         for name, value in self.params:
-            spec = _PARAM_BY_NAME.get(name)
+            spec = table.get(name)
             if spec is None:
-                raise ValueError(f"Px4Config.params: unknown parameter {name!r}; "
-                                 f"known: {', '.join(sorted(_PARAM_BY_NAME))}")
+                raise ValueError(f"{type(self).__name__}.params: unknown parameter {name!r}; "
+                                 f"known: {', '.join(sorted(table))}")
             if not (math.isfinite(float(value)) and spec.lo <= float(value) <= spec.hi):
-                raise ValueError(f"Px4Config.params: {name}={value!r} outside "
+                raise ValueError(f"{type(self).__name__}.params: {name}={value!r} outside "
                                  f"[{spec.lo}, {spec.hi}]")
         for name, hz in self.stream_rates_hz:
             if name not in _STREAM_IDS:
@@ -508,7 +514,18 @@ _SEVERITY = {"emergency": 0, "critical": 2, "error": 3, "warning": 4, "notice": 
 
 
 class Px4Vehicle:
-    """One simulated PX4 multicopter (see the module docstring for the contract)."""
+    """One simulated PX4 multicopter (see the module docstring for the contract).
+
+    Hooks for another autopilot's flavour (:mod:`aircap.sim_sitl.ardupilot` subclasses this):
+    the class attributes ``PARAM_SPECS`` / ``DEFAULT_RATES`` / ``_HANDLERS`` / ``_EMITTERS``
+    and the small ``_*_s`` / ``_*_mode`` / ``_param_*`` methods below.
+    """
+
+    PARAM_SPECS: tuple[ParamSpec, ...] = PX4_PARAMS
+    DEFAULT_RATES: tuple[tuple[str, float], ...] = DEFAULT_STREAM_RATES_HZ
+    _PARAM_INDEX: dict = {p.name: k for k, p in enumerate(PX4_PARAMS)}
+    _HANDLERS: dict  # message id -> handler, set after the class (module bottom)
+    _EMITTERS: dict  # stream name -> emitter
 
     def __init__(self, instance: int, model: VehicleModel, config: Px4Config | None = None,
                  origin: GeoOrigin | None = None):
@@ -530,12 +547,13 @@ class Px4Vehicle:
         self.events: deque = deque(maxlen=200)  # (t, text), also sent as STATUSTEXT
         self.last_internal_error = ""
 
-        self.params: dict[str, float] = {p.name: float(p.default) for p in PX4_PARAMS}
-        self.params["MAV_SYS_ID"] = float(self.system_id)
+        self.params: dict[str, float] = {p.name: float(p.default) for p in self.PARAM_SPECS}
+        if "MAV_SYS_ID" in self.params:
+            self.params["MAV_SYS_ID"] = float(self.system_id)
         for name, value in cfg.params:
             self.params[name] = float(value)
 
-        self._rates = dict(DEFAULT_STREAM_RATES_HZ)
+        self._rates = dict(self.DEFAULT_RATES)
         self._rates.update({k: float(v) for k, v in cfg.stream_rates_hz})
         self._next_due: dict[str, float] = {}
         self._queue: deque = deque()
@@ -563,7 +581,7 @@ class Px4Vehicle:
         self._hold_enu = spawn.copy()
         self._hold_yaw = self.home_yaw
         self._takeoff_z = math.nan
-        self._takeoff_rel = float(self.params["MIS_TAKEOFF_ALT"])
+        self._takeoff_rel = float(self.params.get("MIS_TAKEOFF_ALT", 2.5))
         self._rtl_xy = (0.0, 0.0)
         self._rtl_phase = ""
         self._rtl_alt = math.nan
@@ -676,7 +694,8 @@ class Px4Vehicle:
 
     def set_param(self, name: str, value: float) -> None:
         """Set a parameter from the world/test side (validated like PARAM_SET)."""
-        spec = _PARAM_BY_NAME.get(name)
+        idx = self._PARAM_INDEX.get(name)
+        spec = self.PARAM_SPECS[idx] if idx is not None else None
         if spec is None or not (math.isfinite(value) and spec.lo <= value <= spec.hi):
             raise ValueError(f"bad parameter {name}={value!r}")
         self.params[name] = float(int(value)) if spec.is_int else float(value)
@@ -749,7 +768,7 @@ class Px4Vehicle:
         return msg
 
     def _dispatch(self, msg, now: float) -> None:
-        handler = _HANDLERS.get(msg.get_msgId())
+        handler = self._HANDLERS.get(msg.get_msgId())
         if handler is None:
             self.stats["ignored." + msg.get_type()] += 1
             return
@@ -931,7 +950,7 @@ class Px4Vehicle:
     def _on_param_request_list(self, msg, now):
         if not self._targets_me(msg):
             return
-        for idx in range(len(PX4_PARAMS)):
+        for idx in range(len(self.PARAM_SPECS)):
             self._send_param(idx)
 
     def _on_param_request_read(self, msg, now):
@@ -940,8 +959,8 @@ class Px4Vehicle:
         idx = msg.param_index
         if idx < 0:
             name = _param_name(msg.param_id)
-            idx = next((k for k, p in enumerate(PX4_PARAMS) if p.name == name), -1)
-        if not (0 <= idx < len(PX4_PARAMS)):
+            idx = self._PARAM_INDEX.get(name, -1)
+        if not (0 <= idx < len(self.PARAM_SPECS)):
             self.drops["unknown_param"] += 1  # PX4 does not answer unknown parameters
             return
         self._send_param(idx)
@@ -950,20 +969,12 @@ class Px4Vehicle:
         if not self._targets_me(msg):
             return
         name = _param_name(msg.param_id)
-        spec = _PARAM_BY_NAME.get(name)
-        if spec is None:
+        idx = self._PARAM_INDEX.get(name)
+        if idx is None:
             self.drops["unknown_param"] += 1
             return
-        idx = PX4_PARAMS.index(spec)
-        if spec.is_int:
-            if msg.param_type not in (M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_UINT32,
-                                      M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_UINT8,
-                                      M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_UINT16):
-                value = msg.param_value  # c-cast sender: take the float as the value
-            else:
-                value = float(_float_to_int_bytewise(msg.param_value))
-        else:
-            value = msg.param_value
+        spec = self.PARAM_SPECS[idx]
+        value = self._param_value_from_set(spec, msg)
         if not (math.isfinite(value) and spec.lo <= value <= spec.hi) or \
                 (spec.is_int and value != int(value)) or name == "MAV_SYS_ID":
             self.drops["bad_param"] += 1
@@ -972,15 +983,25 @@ class Px4Vehicle:
         self.params[name] = float(value)
         self._send_param(idx)
 
+    def _param_value_from_set(self, spec: ParamSpec, msg) -> float:
+        """PARAM_SET's value as a number (PX4: INT32 bytewise in the float field)."""
+        if not spec.is_int:
+            return msg.param_value
+        if msg.param_type not in (M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_UINT32,
+                                  M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_UINT8,
+                                  M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_UINT16):
+            return msg.param_value  # c-cast sender: take the float as the value
+        return float(_float_to_int_bytewise(msg.param_value))
+
     def _send_param(self, idx: int) -> None:
-        spec = PX4_PARAMS[idx]
+        spec = self.PARAM_SPECS[idx]
         v = self.params[spec.name]
+        n = len(self.PARAM_SPECS)
         if spec.is_int:  # PX4 encodes integers bytewise in the float field
             self.mav.param_value_send(spec.name.encode(), _int_to_float_bytewise(int(v)),
-                                      M.MAV_PARAM_TYPE_INT32, len(PX4_PARAMS), idx)
+                                      M.MAV_PARAM_TYPE_INT32, n, idx)
         else:
-            self.mav.param_value_send(spec.name.encode(), v, M.MAV_PARAM_TYPE_REAL32,
-                                      len(PX4_PARAMS), idx)
+            self.mav.param_value_send(spec.name.encode(), v, M.MAV_PARAM_TYPE_REAL32, n, idx)
 
     # mission protocol ----------------------------------------------------------------
     def _on_mission_count(self, msg, now):
@@ -1295,7 +1316,7 @@ class Px4Vehicle:
         elif mode is FlightMode.RTL:
             self._rtl_phase = "climb"
             self._rtl_xy = (float(pos[0]), float(pos[1]))
-            self._rtl_alt = max(pos[2], float(self.home_enu[2]) + self.params["RTL_RETURN_ALT"])
+            self._rtl_alt = max(pos[2], float(self.home_enu[2]) + self._rtl_return_alt_m())
             self._hold_yaw = float(st.yaw_rad)
         self._event(now, f"mode {mode.name}", "info", send=False)
 
@@ -1320,7 +1341,7 @@ class Px4Vehicle:
                 return M.MAV_RESULT_DENIED
             self._rates[name] = 0.0
         elif interval_us < 0.5:
-            self._rates[name] = dict(DEFAULT_STREAM_RATES_HZ).get(name, 0.0)
+            self._rates[name] = dict(self.DEFAULT_RATES).get(name, 0.0)
         else:
             self._rates[name] = min(1000.0, 1e6 / interval_us)
         self._next_due.pop(name, None)
@@ -1351,6 +1372,29 @@ class Px4Vehicle:
             self.mav.statustext_send(_SEVERITY[severity], text.encode()[:50])
 
     # ------------------------------------------------------------------ state machine
+    # (hooks: the parameters that drive the shared state machine, PX4's names here)
+    def _landed_disarm_delay_s(self) -> float:
+        """Seconds landed after a flight before auto-disarm (< 0: never)."""
+        return self.params["COM_DISARM_LAND"]
+
+    def _preflight_disarm_delay_s(self) -> float:
+        """Seconds armed on the ground without a takeoff before auto-disarm (<= 0: never)."""
+        return self.params["COM_DISARM_PRFLT"]
+
+    def _velocity_limits(self) -> tuple[float, float, float, float]:
+        """(horizontal m/s, up m/s, down m/s, yaw rate rad/s) caps of velocity setpoints."""
+        p = self.params
+        return (p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"], p["MPC_Z_VEL_MAX_DN"],
+                math.radians(p["MC_YAWRATE_MAX"]))
+
+    def _rtl_return_alt_m(self) -> float:
+        """Return altitude above home."""
+        return self.params["RTL_RETURN_ALT"]
+
+    def _after_takeoff_mode(self) -> FlightMode:
+        """Mode once a takeoff reached its altitude."""
+        return FlightMode.HOLD
+
     def _failsafe(self, mode_or_action, now, why: str) -> None:
         if mode_or_action == "disarm":
             self._do_disarm(now, why)
@@ -1383,13 +1427,13 @@ class Px4Vehicle:
         elif self._has_flown:
             if self._landed_since is None:
                 self._landed_since = now
-            t_land = self.params["COM_DISARM_LAND"]
+            t_land = self._landed_disarm_delay_s()
             if t_land >= 0 and now - self._landed_since >= t_land and \
                     self.mode is not FlightMode.TAKEOFF:
                 self._do_disarm(now, "landed")
                 return
         else:
-            t_pre = self.params["COM_DISARM_PRFLT"]
+            t_pre = self._preflight_disarm_delay_s()
             if t_pre > 0 and now - self._arm_t >= t_pre and self.mode is not FlightMode.TAKEOFF \
                     and not (self.mode is FlightMode.OFFBOARD and self._offboard_moving()):
                 self._do_disarm(now, "no takeoff")
@@ -1458,6 +1502,10 @@ class Px4Vehicle:
             return True
         if ver > 0 and u - self.home_enu[2] > ver:
             return True
+        return self._zone_violation(e, n)
+
+    def _zone_violation(self, e: float, n: float) -> bool:
+        """Outside every inclusion zone (when there is one) or inside an exclusion zone."""
         if not self.fence:
             return False
         inclusions = [z for z in self.fence if z.inclusion]
@@ -1491,7 +1539,7 @@ class Px4Vehicle:
         if mode is FlightMode.TAKEOFF:
             target = (float(self._hold_enu[0]), float(self._hold_enu[1]), self._takeoff_z)
             if pos[2] >= self._takeoff_z - self.config.takeoff_tolerance_m:
-                self.mode = FlightMode.HOLD  # PX4 loiters at the takeoff point afterwards
+                self.mode = self._after_takeoff_mode()  # PX4 loiters at the takeoff point
                 self._hold_enu = np.array(target)
                 self._event(now, "Takeoff complete, Hold", "info", send=False)
             return self._position_setpoint(*target, self._hold_yaw)
@@ -1519,7 +1567,6 @@ class Px4Vehicle:
         sp = self._offboard
         if sp is None:
             return self._hold_setpoint()
-        yaw_rate_max = math.radians(self.params["MC_YAWRATE_MAX"])
         yaw_t = sp["yaw_enu"]
         yaw_rate = sp["yaw_rate_enu"]
         if "position_enu" in sp:
@@ -1528,9 +1575,9 @@ class Px4Vehicle:
                                            yaw_t if math.isfinite(yaw_t) else st.yaw_rad)
         v = sp["velocity_enu"]
         vxy = math.hypot(v[0], v[1])
-        vmax = self.params["MPC_XY_VEL_MAX"]
+        vmax, vup, vdn, yaw_rate_max = self._velocity_limits()
         s = min(1.0, vmax / vxy) if vxy > 0 else 1.0
-        vz = _clamp(float(v[2]), -self.params["MPC_Z_VEL_MAX_DN"], self.params["MPC_Z_VEL_MAX_UP"])
+        vz = _clamp(float(v[2]), -vdn, vup)
         if not math.isfinite(yaw_rate):
             yaw_rate = _YAW_P_GAIN * float(frames.wrap_angle(yaw_t - st.yaw_rad)) \
                 if math.isfinite(yaw_t) else 0.0
@@ -1543,7 +1590,7 @@ class Px4Vehicle:
     def _emit_streams(self, now: float) -> None:
         sched = self._sched
         if sched is None:  # [name, interval, next due, emitter] of every enabled stream
-            sched = self._sched = [[n, 1.0 / hz, self._next_due.get(n, -math.inf), _EMITTERS[n]]
+            sched = self._sched = [[n, 1.0 / hz, self._next_due.get(n, -math.inf), self._EMITTERS[n]]
                                    for n, hz in self._rates.items() if hz > 0]
         d = None
         stats = self.stats
@@ -1578,7 +1625,7 @@ class Px4Vehicle:
 
     def _emit(self, name: str, now: float) -> None:
         self.stats["tx." + name] += 1
-        _EMITTERS[name](self, now, self._derive())
+        self._EMITTERS[name](self, now, self._derive())
 
     def _send(self, name: str, *args) -> None:
         if self.config.signing is None:
@@ -1818,3 +1865,5 @@ _EMITTERS = {
     "TIMESYNC": Px4Vehicle._tx_timesync,
     "AUTOPILOT_VERSION": Px4Vehicle._tx_autopilot_version,
 }
+Px4Vehicle._HANDLERS = _HANDLERS
+Px4Vehicle._EMITTERS = _EMITTERS
