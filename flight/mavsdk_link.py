@@ -89,6 +89,11 @@ class GeodeticToEnu:
         return (-sl * dx + cl * dy, -sp * t + cp * dz, cp * t + sp * dz)
 
 
+# ArduPilot modes (as MAVSDK names them) in which MAVSDK's arm() switches to its Hold first:
+# see MavsdkLink._ardupilot_arm_in_guided.
+_APM_ARM_VIA_GUIDED = ("LAND", "RETURN_TO_LAUNCH", "MISSION", "HOLD")
+
+
 class MavsdkLink(VehicleLink):
     OFFBOARD_PRESTREAM_S = 2.0  # PX4: the stream must be seen > 1 s before the switch
     POLL_MIN_S = 0.002  # reads of the pose closer together than this reuse the last one
@@ -329,19 +334,70 @@ class MavsdkLink(VehicleLink):
         if not polys:
             return False
         await self.geofence.upload_geofence(GeofenceData(polygons=polys, circles=[]))
+        if self.kind == "ardupilot":
+            # ArduPilot stores an uploaded fence but enforces it only with FENCE_ENABLE = 1
+            # (default 0, libraries/AC_Fence/AC_Fence.cpp); its breach action is FENCE_ACTION
+            # (default 1, RTL or Land), which the operator sets. MAVSDK reads the parameter's
+            # type (INT8) first and writes it as a C cast, as ArduPilot expects.
+            from mavsdk.asyncio.plugins.param import ParamAsync
+
+            await ParamAsync(self._system).set_param_int("FENCE_ENABLE", 1)
         return True
 
     async def arm(self) -> None:
         # ArduPilot refuses to arm until its EKF uses GPS (35-40 s after boot): retry; the
         # app bounds the whole call with its timeout.
         while True:
+            if self.kind == "ardupilot":
+                self._poll_status()  # the vehicle's mode, fresh
+            if self.kind == "ardupilot" and self.vehicle_mode in _APM_ARM_VIA_GUIDED:
+                try:
+                    await self._ardupilot_arm_in_guided()
+                    return
+                except Exception:  # noqa: BLE001 - EKF not ready yet, etc.: retried
+                    pass
+            else:
+                try:
+                    await self.action.arm()
+                    return
+                except Exception:  # noqa: BLE001 - ActionError(result=COMMAND_DENIED ...)
+                    if self.kind != "ardupilot":
+                        raise
+            await asyncio.sleep(1.0)
+
+    async def _ardupilot_arm_in_guided(self) -> None:
+        """Arm an ArduCopter left in a mode that cannot arm (LAND after a landing, RTL...).
+
+        MAVSDK 4.1's arm() would first switch it to MAVSDK's "Hold", which it sends to a
+        copter as BRAKE (mode 17, seen on the wire); BRAKE cannot arm either
+        (ModeBrake::allows_arming is false), and when that switch is refused (before the EKF
+        uses GPS) MAVSDK completes its promise twice: std::future_error, and the whole
+        process aborts (seen in tests/test_sitl_ardupilot.py). GUIDED can arm: MAVSDK reaches
+        it through offboard start. The offboard stream is stopped again after arming,
+        because its velocity target would end GUIDED's takeoff (MAVSDK's takeoff switches
+        back to GUIDED itself).
+        """
+        from mavsdk.asyncio.plugins.offboard import VelocityBodyYawspeed
+
+        await self.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+        try:
+            await self.offboard.start()
+            for _ in range(30):  # MAVSDK's arm() reads the mode from the next HEARTBEAT
+                self._poll_status()
+                if self.vehicle_mode not in _APM_ARM_VIA_GUIDED:
+                    break
+                await asyncio.sleep(0.1)
+            await self.action.arm()
+        finally:
             try:
-                await self.action.arm()
-                return
-            except Exception:  # noqa: BLE001 - ActionError(result=COMMAND_DENIED ...)
-                if self.kind != "ardupilot":
-                    raise
-                await asyncio.sleep(1.0)
+                await self.offboard.stop()
+                for _ in range(30):  # let MAVSDK see the Hold, so its takeoff re-enters GUIDED
+                    self._poll_status()
+                    if self.vehicle_mode != "OFFBOARD":
+                        break
+                    await asyncio.sleep(0.1)
+            except Exception:  # noqa: BLE001 - takeoff changes the mode anyway
+                pass
 
     async def takeoff(self, altitude_m: float) -> None:
         try:
@@ -357,8 +413,12 @@ class MavsdkLink(VehicleLink):
         # switches after it has seen the stream (> 2 Hz) for more than 1 s. We stream the
         # zero setpoint ourselves at 10 Hz of the vehicle's time (MAVSDK's own 20 Hz
         # re-send is wall time: too slow in simulated time run faster than real time).
+        prestream_s = self.OFFBOARD_PRESTREAM_S
+        if self.kind == "ardupilot":
+            await self._ardupilot_climb_done()
+            prestream_s = 0.5  # GUIDED needs no stream before the switch; MAVSDK one setpoint
         for attempt in range(3):
-            t_end = self.clock.now() + self.OFFBOARD_PRESTREAM_S
+            t_end = self.clock.now() + prestream_s
             for _ in range(200):
                 await self.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
                 if self.clock.now() >= t_end:
@@ -371,6 +431,22 @@ class MavsdkLink(VehicleLink):
                 if attempt == 2:
                     raise
         self.mode = "offboard"
+
+    ARDUPILOT_CLIMB_WAIT_S = 2.0  # the last 10 % of a climb; start_offboard's timeout is 5 s
+
+    async def _ardupilot_climb_done(self) -> None:
+        """Wait (at most ARDUPILOT_CLIMB_WAIT_S of vehicle time) until the takeoff climb ends.
+
+        ArduCopter's takeoff is a GUIDED sub-mode that the first velocity target ends
+        (ModeGuided::set_velocity starts velocity control), so streaming the zero setpoint
+        as soon as the app sees 90 % of the altitude would stop the climb there.
+        """
+        t_end = self.clock.now() + self.ARDUPILOT_CLIMB_WAIT_S
+        for _ in range(int(self.ARDUPILOT_CLIMB_WAIT_S / 0.1) + 1):
+            if abs(self._vel[2]) < 0.15 or self.clock.now() >= t_end:
+                return
+            await self.clock.sleep_until(self.clock.now() + 0.1)
+            await asyncio.sleep(0)
 
     def set_command(self, cmd: VelocityCommand) -> None:
         m = time.monotonic()
