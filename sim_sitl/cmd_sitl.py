@@ -127,6 +127,13 @@ def add_arguments(p) -> None:
     p.add_argument("--telemetry", choices=("px4", "campaign"), default=None,
                    help="PX4 stream rates: px4 = PX4's onboard link (default), campaign = what "
                         "a flight client needs (pose 10 Hz, the rest 0.5-2 Hz)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default=None,
+                   help="what the MAVLink vehicles speak: px4 (default) or ardupilot (an "
+                        "ArduCopter-like emulation: ArduCopter modes, GUIDED, telemetry on "
+                        "request; vehicle i then sends to 127.0.0.1:14550+i like ArduPilot SITL)")
+    p.add_argument("--ekf-delay", type=float, default=None, metavar="S",
+                   help="ardupilot: seconds after boot before its EKF uses GPS and it can arm "
+                        "(default 35, as ArduCopter SITL)")
     p.add_argument("--campaign", action="store_true",
                    help="long-campaign preset (world.campaign_config): kinematic physics at "
                         "10 Hz in 50 Hz sub-steps, campaign telemetry, person at 2 Hz, "
@@ -170,6 +177,20 @@ def build_world_config(args):
             raise ValueError("--campaign is kinematic; drop --dynamics jsbsim")
     if getattr(args, "telemetry", None):
         over["telemetry"] = args.telemetry
+    autopilot = getattr(args, "autopilot", None)
+    if autopilot:
+        over["autopilot"] = autopilot
+        if autopilot == "ardupilot" and cfg.mav_client_base_port == 14540:
+            if len(cfg.vehicles) > 30:  # 14550 + i must stay below the local 14580 + i
+                raise ValueError("--autopilot ardupilot: at most 30 vehicles on 14550+i")
+            over["mav_client_base_port"] = 14550  # ArduPilot SITL's UDP output port
+        if autopilot == "ardupilot" and cfg.px4_params:
+            raise ValueError("--autopilot ardupilot: the scenario sets PX4 parameters; give it "
+                             "[scenario] autopilot = 'ardupilot' instead")
+    if getattr(args, "ekf_delay", None) is not None:
+        if not (math.isfinite(args.ekf_delay) and 0 <= args.ekf_delay <= 600):
+            raise ValueError("--ekf-delay must be in [0, 600] s")
+        over["ekf_gps_delay_s"] = args.ekf_delay
     if args.dynamics:
         over["dynamics"] = args.dynamics
     if args.seed is not None:
@@ -196,7 +217,8 @@ def run(args) -> int:
         print(f"aircap sitl: {e}", file=sys.stderr)
         return 2
     world = SitlWorld(cfg)
-    print(f"aircap sitl: {len(world.px4)} PX4-like, {len(world.tellos)} Tello-like vehicle(s); "
+    flavour = "ArduCopter-like" if cfg.autopilot == "ardupilot" else "PX4-like"
+    print(f"aircap sitl: {len(world.px4)} {flavour}, {len(world.tellos)} Tello-like vehicle(s); "
           f"speed {args.speed:g}x; duration {'unbounded' if duration is None else duration}")
     for line in world.describe_endpoints():
         print("  " + line)

@@ -6,6 +6,7 @@ Example (``docs/examples/scenario_faults.toml`` has every field)::
     name = "two drones, lossy link"
     duration_s = 120.0
     dynamics = "jsbsim"          # or "kinematic" (PX4-like vehicles; Tellos are kinematic)
+    autopilot = "px4"            # or "ardupilot" (ArduCopter-like MAVLink vehicles)
     seed = 7                     # fault randomness (links, wind, GPS)
 
     [person]
@@ -179,7 +180,7 @@ def parse_scenario(data: dict, src: str = "<scenario>", base_dir: Path | None = 
     top = _table(src, data, "top level", {"scenario", "person", "vehicle", "fence", "faults",
                                            "endpoints"})
     sc = _table(src, top.get("scenario"), "scenario",
-                {"name", "duration_s", "dynamics", "seed", "origin"})
+                {"name", "duration_s", "dynamics", "seed", "origin", "autopilot"})
     name = sc.get("name", "scenario")
     if not isinstance(name, str):
         raise _err(src, "scenario.name", "must be a string")
@@ -189,6 +190,10 @@ def parse_scenario(data: dict, src: str = "<scenario>", base_dir: Path | None = 
         raise _err(src, "scenario.dynamics", f"must be 'jsbsim' or 'kinematic', got {dynamics!r}")
     seed = _int(src, "scenario.seed", sc.get("seed", 0), 0, 2**63 - 1)
     kw: dict = {"dynamics": dynamics, "seed": seed}
+    autopilot = sc.get("autopilot", "px4")  # what the MAVLink vehicles speak
+    if autopilot not in ("px4", "ardupilot"):
+        raise _err(src, "scenario.autopilot", f"must be 'px4' or 'ardupilot', got {autopilot!r}")
+    kw["autopilot"] = autopilot
     if "origin" in sc:
         lat, lon, alt = _vec(src, "scenario.origin", sc["origin"], 3)
         if not (-90 < lat < 90 and -180 <= lon <= 180):
@@ -267,12 +272,31 @@ def parse_scenario(data: dict, src: str = "<scenario>", base_dir: Path | None = 
         zones, params = _fence(src, top["fence"], kw.get("origin", WorldConfig().origin),
                                base_dir, specs)
         kw["fence_zones"] = zones
-        kw["px4_params"] = params
+        if autopilot == "ardupilot":
+            kw["ardupilot_params"] = _ardupilot_fence_params(src, params)
+        else:
+            kw["px4_params"] = params
     try:
         world = WorldConfig(**kw)
     except ValueError as e:
         raise ScenarioError(f"{src}: {e}") from e
     return Scenario(name=name, duration_s=duration, world=world, path=src)
+
+
+def _ardupilot_fence_params(src, px4_params) -> tuple:
+    """The [fence] table's PX4 parameters as ArduCopter's: the preloaded fence is enabled
+    (FENCE_ENABLE 1); action none/warn -> FENCE_ACTION 0 (report), hold -> 4 (Brake),
+    return -> 1 (RTL or Land), land -> 2; max_alt_m -> FENCE_ALT_MAX."""
+    out = [("FENCE_ENABLE", 1.0)]
+    for name, value in px4_params:
+        if name == "GF_ACTION":
+            act = {0: 0, 1: 0, 2: 4, 3: 1, 5: 2}.get(int(value))
+            if act is None:
+                raise _err(src, "fence.action", "ArduCopter has no 'terminate' fence action")
+            out.append(("FENCE_ACTION", float(act)))
+        elif name == "GF_MAX_VER_DIST":
+            out.append(("FENCE_ALT_MAX", max(10.0, float(value))))
+    return tuple(out)
 
 
 def _fence(src, d, origin, base_dir, specs):

@@ -54,6 +54,7 @@ Addr = tuple[str, int]
 KINDS = ("px4", "tello")
 DYNAMICS = ("jsbsim", "kinematic")
 TELEMETRY = ("px4", "campaign")
+AUTOPILOTS = ("px4", "ardupilot")  # what the MAVLink ("px4"-kind) vehicles speak
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,12 @@ class WorldConfig:
     # > 0: kinematic models integrate in sub-steps of at most this many seconds (same
     # trajectory as a world ticking at 1 / kinematic_substep_s, at a coarser tick's cost).
     kinematic_substep_s: float = 0.0
+    # "ardupilot": the MAVLink vehicles are ArduCopter-like (sim_sitl.ardupilot), with
+    # ardupilot_params (ArduCopter names) instead of px4_params and an EKF that uses GPS
+    # ekf_gps_delay_s after boot. Endpoint keys stay ("px4", i).
+    autopilot: str = "px4"
+    ardupilot_params: tuple[tuple[str, float], ...] = ()
+    ekf_gps_delay_s: float = 35.0
 
     def __post_init__(self):
         if not (isinstance(self.vehicles, tuple) and self.vehicles
@@ -138,6 +145,16 @@ class WorldConfig:
         if self.telemetry not in TELEMETRY:
             raise ValueError(f"WorldConfig.telemetry must be one of {TELEMETRY}, got "
                              f"{self.telemetry!r}")
+        if self.autopilot not in AUTOPILOTS:
+            raise ValueError(f"WorldConfig.autopilot must be one of {AUTOPILOTS}, got "
+                             f"{self.autopilot!r}")
+        if self.autopilot == "ardupilot" and self.px4_params:
+            raise ValueError("WorldConfig.px4_params are PX4 parameters; with autopilot = "
+                             "'ardupilot' give ardupilot_params (e.g. FENCE_ACTION)")
+        if self.autopilot == "px4" and self.ardupilot_params:
+            raise ValueError("WorldConfig.ardupilot_params need autopilot = 'ardupilot'")
+        if not (math.isfinite(self.ekf_gps_delay_s) and 0.0 <= self.ekf_gps_delay_s <= 600.0):
+            raise ValueError("WorldConfig.ekf_gps_delay_s must be in [0, 600] s")
         if not (math.isfinite(self.kinematic_substep_s) and 0 <= self.kinematic_substep_s <= 0.1):
             raise ValueError("WorldConfig.kinematic_substep_s must be in [0, 0.1] s (0: off)")
         lat, lon, alt = self.origin
@@ -299,12 +316,22 @@ class SitlWorld:
             rates = CAMPAIGN_STREAM_RATES_HZ + tuple(rates)
         self._clean = cfg.link.is_clean
         self._rx_pending = 0  # datagrams handed to deliver() not yet given to a core
-        px4_cfg = Px4Config(physics_dt_s=self.dt, params=cfg.px4_params, stream_rates_hz=rates)
+        if cfg.autopilot == "ardupilot":
+            from .ardupilot import ArduCopterConfig, ArduCopterVehicle
+
+            mav_cls = ArduCopterVehicle
+            px4_cfg = ArduCopterConfig(physics_dt_s=self.dt, params=cfg.ardupilot_params,
+                                       stream_rates_hz=rates,
+                                       ekf_gps_delay_s=cfg.ekf_gps_delay_s)
+        else:
+            mav_cls = Px4Vehicle
+            px4_cfg = Px4Config(physics_dt_s=self.dt, params=cfg.px4_params,
+                                stream_rates_hz=rates)
         for spec in cfg.vehicles:
             if spec.kind == "px4":
                 i = len(self.px4)
                 model = self._model(spec, cfg.dynamics)
-                core = Px4Vehicle(i, model, px4_cfg, origin)
+                core = mav_cls(i, model, px4_cfg, origin)
                 if cfg.fence_zones:
                     core.fence = list(cfg.fence_zones)
                 self.px4.append(core)
@@ -547,7 +574,7 @@ class SitlWorld:
         lines = []
         for core in self.px4:
             ep = self._ep[("px4", core.instance)]
-            lines.append(f"px4 {core.instance}: MAVLink sysid {core.system_id} udp "
+            lines.append(f"{c.autopilot} {core.instance}: MAVLink sysid {core.system_id} udp "
                          f"{ep.local[0]}:{ep.local[1]} -> {ep.remote[0]}:{ep.remote[1]} "
                          f"(client: udpin://0.0.0.0:{ep.remote[1]})")
         for core in self.tellos:
