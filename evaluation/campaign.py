@@ -38,6 +38,7 @@ class Job:
     method: str  # policy path, or orbit / frontal / mpc
     variant: str | None  # None: the policy's own
     label: str
+    broken: str = ""  # why the policy file cannot be read (tolerate_broken expansion only)
 
 
 @dataclass
@@ -52,9 +53,13 @@ class JobResult:
     extra: dict = field(default_factory=dict)
 
 
-def expand_methods(methods: list[str]) -> list[Job]:
+def expand_methods(methods: list[str], tolerate_broken: bool = False) -> list[Job]:
     """Jobs for a method list; ``mpc`` runs once per drone count the others use (1 and 2
-    by default); ``orbit``/``frontal`` run with the single-drone variant unless given one."""
+    by default); ``orbit``/``frontal`` run with the single-drone variant unless given one.
+
+    ``tolerate_broken``: a policy file that exists but cannot be read becomes a job with
+    variant None (the SITL campaign flies it, and the flight app's pre-flight refuses it:
+    the run is reported as failed instead of the campaign refusing to start)."""
     from aircap.task.evaluate import OnnxPolicy
 
     jobs: list[Job] = []
@@ -76,7 +81,13 @@ def expand_methods(methods: list[str]) -> list[Job]:
         else:
             if not os.path.isfile(name):
                 raise ValueError(f"method {m!r}: no such policy file (or use orbit, frontal, mpc)")
-            meta = OnnxPolicy(name).metadata
+            try:
+                meta = OnnxPolicy(name).metadata
+            except ValueError as e:
+                if not tolerate_broken:
+                    raise
+                jobs.append(Job(name, var, Path(name).stem, broken=str(e)))
+                continue
             v = var or meta.variant
             label = Path(name).stem if var is None else f"{Path(name).stem}@{v}"
             jobs.append(Job(name, var, label))
@@ -120,7 +131,11 @@ def run_job(job: Job, runs: int, seed: int, duration_s: float) -> JobResult:
                      wall_s=time.perf_counter() - t0, extra=extra)
 
 
-def _run_all(jobs, runs, seed, duration_s, workers, ray_address):
+def run_tasks(fn, tasks: list[tuple], workers: int = 0, ray_address: str | None = None) -> list:
+    """``[fn(*t) for t in tasks]`` in a local process pool (default), or as Ray tasks with
+    ``ray_address`` (``"local"`` starts a local Ray). ``fn`` must be a picklable module-level
+    function; results come back in the order of ``tasks``. Shared by the fast-model and the
+    SITL campaigns."""
     if ray_address:
         import ray
 
@@ -129,22 +144,26 @@ def _run_all(jobs, runs, seed, duration_s, workers, ray_address):
                      ignore_reinit_error=True, log_to_driver=False)
         else:
             ray.init(address=ray_address, ignore_reinit_error=True, log_to_driver=False)
-        remote = ray.remote(run_job)
+        remote = ray.remote(fn)
         try:
-            return ray.get([remote.remote(j, runs, seed, duration_s) for j in jobs])
+            return ray.get([remote.remote(*t) for t in tasks])
         finally:
             ray.shutdown()
     workers = workers or os.cpu_count() or 1
-    if workers <= 1 or len(jobs) <= 1:
-        return [run_job(j, runs, seed, duration_s) for j in jobs]
+    if workers <= 1 or len(tasks) <= 1:
+        return [fn(*t) for t in tasks]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    # spawn: no onnxruntime session or OSQP workspace is ever shared across a fork.
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
+    # spawn: no onnxruntime session, OSQP workspace or event loop is shared across a fork.
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)),
                              mp_context=mp.get_context("spawn")) as ex:
-        futs = [ex.submit(run_job, j, runs, seed, duration_s) for j in jobs]
+        futs = [ex.submit(fn, *t) for t in tasks]
         return [f.result() for f in futs]
+
+
+def _run_all(jobs, runs, seed, duration_s, workers, ray_address):
+    return run_tasks(run_job, [(j, runs, seed, duration_s) for j in jobs], workers, ray_address)
 
 
 # ---------------------------------------------------------------------------- claims
@@ -228,18 +247,25 @@ def check_claims(results: list[JobResult]) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------- outputs
-def _table(results: list[JobResult]) -> list[str]:
+def _pct(x) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.1%}"
+
+
+def _table(results: list[JobResult], extra_cols: tuple = ()) -> list[str]:
+    """One markdown table; ``extra_cols``: (header, fn(JobResult) -> str) appended."""
     hdr = ("| method | CPE median px | CPE IQR px | MPE median m | MPE IQR m | fully (any) | "
            "partly (any) | partly (all) | min sep m | collisions | safety interventions | wall s |")
-    rows = [hdr, "|" + "---|" * 12]
+    hdr += "".join(f" {h} |" for h, _ in extra_cols)
+    rows = [hdr, "|" + "---|" * (12 + len(extra_cols))]
     for r in results:
         s = r.summary
-        interventions = r.extra.get("bad_actions", 0)
+        interventions = r.extra.get("safety_interventions", r.extra.get("bad_actions", 0))
         rows.append(
             f"| {r.label} | {_fmt(s['cpe_median_px'], 0)} | {_fmt(s['cpe_iqr_px'], 0)} | "
-            f"{_fmt(s['mpe_median_m'])} | {_fmt(s['mpe_iqr_m'])} | {s['fully_any']:.1%} | "
-            f"{s['visible_any']:.1%} | {s['visible_all']:.1%} | {_fmt(s.get('min_separation_m'))} | "
-            f"{r.extra.get('collisions', 0)} | {interventions} | {r.wall_s:.1f} |")
+            f"{_fmt(s['mpe_median_m'])} | {_fmt(s['mpe_iqr_m'])} | {_pct(s['fully_any'])} | "
+            f"{_pct(s['visible_any'])} | {_pct(s['visible_all'])} | "
+            f"{_fmt(s.get('min_separation_m'))} | {r.extra.get('collisions', 0)} | "
+            f"{interventions} | {r.wall_s:.1f} |" + "".join(f" {fn(r)} |" for _, fn in extra_cols))
     return rows
 
 
@@ -279,7 +305,7 @@ def _parquet(results: list[JobResult], path: Path):
         a = r.arrays
         R, T = a["mpe_m"].shape
         cols = {
-            "method": pa.array([r.label] * (R * T)),
+            "method": pa.array([r.label] * (R * T), type=pa.string()),
             "run": np.repeat(np.arange(R), T).astype(np.int32),
             "step": np.tile(np.arange(T), R).astype(np.int32),
             "mpe_m": a["mpe_m"].ravel(),
@@ -288,6 +314,9 @@ def _parquet(results: list[JobResult], path: Path):
             "min_person_distance_m": a["min_person_distance_m"].ravel(),
             "visible_any": a["partly_visible"].any(axis=-1).ravel(),
         }
+        for opt in ("recorded", "t_s"):  # SITL runs: which steps were flown, simulated time
+            if opt in a:
+                cols[opt] = a[opt].ravel()
         for k in range(kmax):
             has = k < r.num_drones
             cols[f"cpe_px_d{k}"] = a["cpe_px"][..., k].ravel() if has else np.full(R * T, np.nan)
@@ -299,17 +328,28 @@ def _parquet(results: list[JobResult], path: Path):
     pq.write_table(pa.concat_tables(tables), path)
 
 
-def write_outputs(results: list[JobResult], out: Path, meta: dict) -> dict:
+FAST_NOTES = ("Safety interventions: the fast model has no safety layer in the loop; the "
+              "column counts actions the environment had to replace (non-finite).",)
+
+
+def write_outputs(results: list[JobResult], out: Path, meta: dict, *,
+                  title: str = "# aircap evaluation campaign", notes: tuple = FAST_NOTES,
+                  extra_cols: tuple = (), sections: tuple = ()) -> dict:
+    """report.md, the figure 5/6 PNGs, steps.parquet and summary.json of ``results`` in
+    ``out``; ``notes`` (paragraphs), ``extra_cols`` (see :func:`_table`) and ``sections``
+    (lists of report lines, e.g. a fast-model vs SITL comparison) let the SITL campaign
+    write its report with the same code."""
     out.mkdir(parents=True, exist_ok=True)
-    claims = check_claims(results)
-    lines = ["# aircap evaluation campaign", "",
+    claims = check_claims([r for r in results if not r.extra.get("failed")])
+    lines = [title, "",
              f"- runs per method: {meta['runs']} held-out person trajectories of "
              f"{meta['duration_s']:.0f} s (the same for every method), seed {meta['seed']}",
              f"- wall time: {meta['wall_s']:.1f} s on {meta['machine']}",
-             f"- executor: {meta['executor']}", ""]
+             f"- executor: {meta['executor']}"]
+    lines += [f"- {x}" for x in meta.get("details", ())] + [""]
     for k in sorted({r.num_drones for r in results}):
         rs = [r for r in results if r.num_drones == k]
-        lines += [f"## {k} drone{'s' if k > 1 else ''}", ""] + _table(rs) + [""]
+        lines += [f"## {k} drone{'s' if k > 1 else ''}", ""] + _table(rs, extra_cols) + [""]
         name = "fig5_single.png" if k == 1 else ("fig6_multi.png" if k == 2 else f"fig_k{k}.png")
         _figure(rs, out / name, f"{k} drone{'s' if k > 1 else ''}")
         lines += [f"![{name}]({name})", ""]
@@ -319,9 +359,11 @@ def write_outputs(results: list[JobResult], out: Path, meta: dict) -> dict:
             f"{r.label}: p50 {_fmt(r.extra['mpc_solve'].get('solve_us_p50'), 0)} us, p99 "
             f"{_fmt(r.extra['mpc_solve'].get('solve_us_p99'), 0)} us over "
             f"{r.extra['mpc_solve'].get('solves', 0)} solves" for r in mpcs), ""]
-    lines += ["Safety interventions: the fast model has no safety layer in the loop; the column "
-              "counts actions the environment had to replace (non-finite).", "",
-              "## The paper's claims, here", ""]
+    for n in notes:
+        lines += [n, ""]
+    for sec in sections:
+        lines += list(sec) + [""]
+    lines += ["## The paper's claims, here", ""]
     for c in claims:
         verdict = {True: "holds", False: "does NOT hold", None: "reported"}[c["holds"]]
         lines.append(f"- **{c['claim']}**: {verdict}. {c['numbers']}. {c['note']}".rstrip(". ") + ".")
@@ -333,8 +375,16 @@ def write_outputs(results: list[JobResult], out: Path, meta: dict) -> dict:
                "results": [{"method": r.label, "variant": r.variant, "num_drones": r.num_drones,
                             "wall_s": r.wall_s, **r.extra, **_jsonable(r.summary)}
                            for r in results]}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
     return summary
+
+
+def _json_default(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
 def _jsonable(d):
@@ -348,10 +398,15 @@ def _jsonable(d):
 
 
 def run_campaign(methods: list[str], out: str | Path, runs: int = 20, duration_s: float = 120.0,
-                 seed: int = 0, workers: int = 0, ray_address: str | None = None) -> dict:
+                 seed: int = 0, workers: int = 0, ray_address: str | None = None,
+                 skip_broken: bool = False) -> dict:
+    """The fast-model campaign (module docstring). ``skip_broken``: leave out policy files
+    that cannot be read (listed in ``meta["skipped"]``) instead of refusing to start."""
     import platform
 
-    jobs = expand_methods(methods)
+    jobs = expand_methods(methods, tolerate_broken=skip_broken)
+    skipped = [{"method": j.method, "why": j.broken} for j in jobs if j.broken]
+    jobs = [j for j in jobs if not j.broken]
     if not jobs:
         raise ValueError("no methods to evaluate")
     t0 = time.perf_counter()
@@ -361,4 +416,8 @@ def run_campaign(methods: list[str], out: str | Path, runs: int = 20, duration_s
             "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "executor": f"ray ({ray_address})" if ray_address else
             f"process pool ({workers or os.cpu_count()} workers)"}
+    if skipped:
+        meta["skipped"] = skipped
+        meta["details"] = [f"left out (cannot be read): {s['method']}: {s['why']}"
+                           for s in skipped]
     return write_outputs(results, Path(out), meta)

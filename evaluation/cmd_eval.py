@@ -20,6 +20,19 @@ The campaign (the paper's experiments side by side, :mod:`aircap.evaluation.camp
 runs every method on the same held-out trajectories (``mpc`` once per team size), in a
 local process pool or on a Ray cluster, and writes report.md, the figure 5/6 box plots,
 steps.parquet and summary.json into the folder; it prints its wall time.
+
+The SITL campaign (:mod:`aircap.evaluation.sitl_campaign`):
+
+    aircap eval --methods policies/1.4.onnx,orbit,frontal,mpc --runs 3 --duration 120 \
+        --sitl [--observe mocap|detector] [--speed 8] [--dynamics kinematic|jsbsim] \
+        [--ray ADDRESS|local] [--workers N] --out campaign_sitl/
+
+flies the same methods on the same held-out trajectories through the SITL (MAVLink
+autopilots, the flight app with its safety layer, FOLLOW_TARGET or the cameras), writes the
+same outputs into the folder, runs the fast-model campaign too (into ``OUT/fast``, unless
+``--no-fast``) and puts both side by side in report.md; it prints both wall times.
+``--runs`` defaults to 3 with ``--sitl`` (see docs/evaluation.md for the full campaign's
+time on this machine).
 """
 
 from __future__ import annotations
@@ -32,7 +45,8 @@ def add_arguments(parser) -> None:
     g = parser.add_mutually_exclusive_group(required=True)
     g.add_argument("--method", help="policy file (.onnx) or a baseline: orbit, frontal")
     g.add_argument("--methods", help="comma-separated list of methods")
-    parser.add_argument("--runs", type=int, default=20, help="runs per method (default 20)")
+    parser.add_argument("--runs", type=int, default=None,
+                        help="runs per method (default 20; 3 with --sitl)")
     parser.add_argument("--seed", type=int, default=0, help="seed of starts and MoCap noise")
     parser.add_argument("--variant", default=None,
                         help="task variant (team size, camera); default: the policy file's, "
@@ -50,9 +64,20 @@ def add_arguments(parser) -> None:
     c.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="campaign: run on a Ray cluster (ray.init(address=...); 'local' starts one)")
     c.add_argument("--sitl", action="store_true",
-                   help="campaign in the SITL (not available yet: see the evaluation issue)")
+                   help="campaign through the SITL and the flight app (see docs/evaluation.md)")
     c.add_argument("--observe", default="mocap", choices=["mocap", "detector"],
-                   help="person observations for the SITL campaign (not available yet)")
+                   help="SITL: the person from FOLLOW_TARGET (mocap, default) or the cameras "
+                        "(detector: SITL camera server + ArUco + cooperative tracker)")
+    c.add_argument("--speed", type=float, default=8.0,
+                   help="SITL: simulated seconds per wall second of each run (default 8)")
+    c.add_argument("--dynamics", default="kinematic", choices=["kinematic", "jsbsim"],
+                   help="SITL: vehicle physics (kinematic campaign world, or JSBSim)")
+    c.add_argument("--port-base", type=int, default=30000,
+                   help="SITL: run s uses loopback ports PORT_BASE + 100 s + 0..99")
+    c.add_argument("--camera-rate", type=float, default=5.0,
+                   help="SITL --observe detector: frames per simulated second and drone")
+    c.add_argument("--no-fast", action="store_true",
+                   help="SITL: do not also run the fast-model campaign for the side-by-side")
 
 
 def evaluate_methods(methods, runs, seed, variant=None, trajectory="eval-120s", max_steps=None):
@@ -92,14 +117,20 @@ def _print_table(d: dict) -> None:
 
 def run(args) -> int:
     methods = [args.method] if args.method else [m for m in args.methods.split(",") if m]
+    if args.runs is None:
+        args.runs = 3 if args.sitl else 20
     if args.runs < 1:
         print("aircap eval: --runs must be >= 1", file=sys.stderr)
         return 2
-    if args.sitl or args.observe != "mocap":
-        print("aircap eval: the SITL campaign (--sitl, --observe detector) is not built yet; "
-              "`aircap demo` flies one SITL comparison run. The fast-model campaign runs "
-              "without these flags.", file=sys.stderr)
+    if (args.observe != "mocap" or args.no_fast) and not args.sitl:
+        print("aircap eval: --observe and --no-fast belong to the SITL campaign: add --sitl",
+              file=sys.stderr)
         return 2
+    if args.sitl:
+        if not args.out:
+            print("aircap eval: --sitl needs --out DIR", file=sys.stderr)
+            return 2
+        return _sitl_campaign(methods, args)
     if args.out:
         return _campaign(methods, args)
     try:
@@ -137,3 +168,50 @@ def _campaign(methods, args) -> int:
         print(f"fast-model campaign wall time: {summary['meta']['wall_s']:.1f} s "
               f"({summary['meta']['executor']}); report: {args.out}/report.md")
     return 0
+
+
+def _sitl_campaign(methods, args) -> int:
+    from pathlib import Path
+
+    from aircap.evaluation.campaign import run_campaign
+    from aircap.evaluation.sitl_campaign import SitlSettings, run_sitl_campaign
+
+    try:
+        st = SitlSettings(observe=args.observe, dynamics=args.dynamics, speed=args.speed,
+                          port_base=args.port_base, camera_rate_hz=args.camera_rate)
+        fast = None
+        if not args.no_fast:
+            fast = run_campaign(methods, Path(args.out) / "fast", runs=args.runs,
+                                duration_s=args.duration, seed=args.seed,
+                                workers=args.workers, ray_address=args.ray, skip_broken=True)
+        summary = run_sitl_campaign(methods, args.out, runs=args.runs,
+                                    duration_s=args.duration, seed=args.seed,
+                                    workers=args.workers, ray_address=args.ray,
+                                    settings=st, fast=fast)
+    except ValueError as e:
+        print(f"aircap eval: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary, default=str))
+        return 0
+    for r in summary["results"]:
+        fails = "".join(f"\n    run {f['run']} failed (exit {f['exit_code']}): {f['why']}"
+                        for f in r["failed_runs"])
+        print(f"{r['method']:<24} SITL runs ok {r['runs_ok']}/{r['runs']}  in view "
+              f"{_pct(r['visible_any'])}  MPE median {_fmt(r['mpe_median_m'], ' m')}  CPE "
+              f"median {_fmt(r['cpe_median_px'], ' px')}{fails}")
+    for c in summary["claims"]:
+        v = {True: "holds", False: "does NOT hold", None: "reported"}[c["holds"]]
+        print(f"claim (SITL): {c['claim']}: {v} ({c['numbers']})")
+    if fast is not None:
+        print(f"fast-model campaign wall time: {fast['meta']['wall_s']:.1f} s "
+              f"({fast['meta']['executor']}); report: {args.out}/fast/report.md")
+    m = summary["meta"]
+    print(f"SITL campaign wall time: {m['wall_s']:.1f} s ({m['executor']}; "
+          f"{m['sitl']['tracked_sim_s']:.0f} s of tracking flown at {m['sitl']['speed']:g}x "
+          f"requested); report: {args.out}/report.md")
+    return 0
+
+
+def _pct(v):
+    return "-" if v is None else f"{v:.1%}"

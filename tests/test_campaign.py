@@ -75,6 +75,10 @@ def test_eval_command_runs_a_campaign(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "fast-model campaign wall time" in out
     assert (tmp_path / "c" / "report.md").is_file()
-    # The SITL campaign is not built yet: a clear refusal, not a silent fast-model run.
-    assert main(["eval", "--methods", "orbit", "--sitl", "--out", str(tmp_path / "d")]) == 2
-    assert "not built yet" in capsys.readouterr().err
+    # SITL-only flags without --sitl, or --sitl without a folder: a clear refusal, not a
+    # silent fast-model run (the SITL campaign itself: tests/test_campaign_sitl.py).
+    assert main(["eval", "--methods", "orbit", "--observe", "detector", "--out",
+                 str(tmp_path / "d")]) == 2
+    assert "add --sitl" in capsys.readouterr().err
+    assert main(["eval", "--methods", "orbit", "--sitl"]) == 2
+    assert "--sitl needs --out" in capsys.readouterr().err
