@@ -102,6 +102,14 @@ PERSON = "person_keepout"
 INFEASIBLE = "infeasible"
 
 
+def _cap(D: float, b2: float, T: float) -> float:
+    """Largest allowed closing speed for stop-point clearance D (negative: must open):
+    ``min(sqrt(b2 D), D / T)``, the stopping-distance law and no overshoot in one tick."""
+    if D >= 0.0:
+        return min(_sqrt(b2 * D), D / T)
+    return -min(_sqrt(-b2 * D), -D / T)
+
+
 def _exact_projection(u0, cons, amounts, vmax, vzmax):
     """Nearest point to u0 satisfying every half-space in ``cons``: tries active sets of
     1, 2 and 3 of the (at most 4) limits that acted most, and returns the first that meets
@@ -315,6 +323,19 @@ class SafetyFilter:
         self._vxybound = -(vxy + 1e-6)
         self._reach_fence = vxy * vxy / self._bxy2 + 1.0
         self._box_fence = self._reach_fence + self._lag * vxy
+        # The numbers filter() needs, unpacked into locals at each call (same order there).
+        self._k = (c.max_yaw_rate_rad_s, c.max_speed_xy_m_s, c.max_speed_z_m_s,
+                   c.potential_enabled, c.potential_gain, c.potential_clamp,
+                   c.potential_max_push_m_s / c.potential_clamp, c.teammate_max_age_s,
+                   c.neighbour_d_thr_m, c.neighbour_d_inf_m, c.person_d_thr_m,
+                   c.person_d_inf_m, c.altitude_margin_m, c.fence_margin_m,
+                   c.reciprocal_share, c.min_separation_m, c.separation_margin_m,
+                   c.person_max_speed_m_s, c.person_head_above_estimate_m,
+                   c.keepout_height_above_head_m, c.keepout_radius_m, c.person_std_k,
+                   c.person_margin_m, c.shaping_radius_xy_m_s, c.shaping_radius_z_m_s,
+                   c.projection_passes, c.tick_s)
+        self._alt_hi = fence.max_alt_m if fence is not None else math.inf
+        self._alt_lo = fence.min_alt_m if fence is not None else -math.inf
         self._d_yaw = f"limit {c.max_yaw_rate_rad_s} rad/s"
         self._d_vxy = f"limit {c.max_speed_xy_m_s} m/s"
         self._d_vz = f"limit {c.max_speed_z_m_s} m/s"
@@ -346,9 +367,7 @@ class SafetyFilter:
                     flip = r * (1.0 - math.cos(math.pi / INCLUSION_CIRCLE_SIDES)) + 1e-6
                 else:
                     flip = -1.0
-                segs.append((s.ax, s.ay, dx, dy, 1.0 / (L * L), flip,
-                             0.5 * (s.ay + s.by), 0.5 * L + self._box_fence, nx0, ny0,
-                             s.label))
+                segs.append((s.ax, s.ay, dx, dy, 1.0 / (L * L), flip, nx0, ny0, s.label))
         self._segs = tuple(segs)
         self._excl_circles = tuple(fence.exclusion_circles) if fence is not None else ()
         self._grid = _Grid(fence, self._segs, self._box_fence + c.fence_margin_m) \
@@ -356,61 +375,56 @@ class SafetyFilter:
         self._inside = _inside_test(fence) if fence is not None else None
 
     # ------------------------------------------------------------------ helpers
-    def _cap(self, D: float, b2: float) -> float:
-        """Largest allowed closing speed for stop-point clearance D (negative: must open)."""
-        T = self._T
-        if D >= 0.0:
-            return min(_sqrt(b2 * D), D / T)
-        return -min(_sqrt(-b2 * D), -D / T)
-
     def _hold(self, t: float, why: str) -> tuple[VelocityCommand, list[Intervention]]:
         self.invalid_count += 1
         return (VelocityCommand(t, (0.0, 0.0, 0.0), 0.0),
                 [_iv(INVALID_INPUT, 0.0, why)])
 
-    def _person_limit(self, px, py, pz, vx, vy, vz, pp, vp, R, top, margin, vmax, vzmax):
-        """(nx, ny, nz, bound) of the keep-out cylinder (radius R, up to ``top``) for a
-        person who may close at ``vp``, on the plane through the cylinder's nearest point;
-        None when it cannot bind this tick."""
+    def _person_limits(self, px, py, pz, vx, vy, vz, pp, vp, R0, top0, infl, sig, margin,
+                       vmax, vzmax):
+        """(envelope, core): the keep-out cylinder's limits (nx, ny, nz, bound) for a person
+        who may close at ``vp``, on the plane through the cylinder's nearest point. The
+        envelope is the cylinder grown by ``infl`` with ``margin``, the core grown by
+        ``sig``; None where a layer cannot bind this tick (the core is only looked at when
+        the envelope binds)."""
         hxr, hyr = px - pp[0], py - pp[1]
         rh = math.hypot(hxr, hyr)
         if rh > 1e-9:
             ex, ey = hxr / rh, hyr / rh
         else:
             ex, ey = 1.0, 0.0
-        # Signed distance to the cylinder and the direction that leaves it soonest.
-        if pz > top and rh <= R:
-            nx, ny, nz, rho = 0.0, 0.0, 1.0, pz - top
-        elif pz > top:
-            a, bb = rh - R, pz - top
-            rho = math.hypot(a, bb)
-            nx, ny, nz = ex * a / rho, ey * a / rho, bb / rho
-        elif rh < R and top - pz < R - rh:
-            nx, ny, nz, rho = 0.0, 0.0, 1.0, pz - top  # inside, nearer the top
-        else:
-            nx, ny, nz, rho = ex, ey, 0.0, rh - R
-        nxy = math.hypot(nx, ny)
-        D = rho + self._lag * (nx * vx + ny * vy + nz * vz - vp * nxy) - margin
-        if D >= self._reach + self._vbound:
-            return None
-        b2 = self._bxy2 if nz * nz < 1e-6 else (self._bz2 if nxy < 1e-3 else self._bmix2)
-        b = min(-self._cap(D, b2) + vp * nxy, vmax * nxy + vzmax * abs(nz))
-        if b <= -self._vbound:
-            return None
-        return nx, ny, nz, b
-
-    def _plane_bound(self, nx, ny, nz, px, py, pz, vx, vy, vz, pp, vp, R, top, margin,
-                     vmax, vzmax):
-        """(stop-point clearance D, bound b) of the keep-out on the separating plane of unit
-        normal n (nz >= 0): the cylinder's support function h(n) = n_xy.c + R |n_xy| +
-        nz top gives the clearance n.p - h(n), which for the nearest-point normal is the
-        distance that _person_limit uses and for any other normal is smaller (so a limit
-        on any such plane keeps the vehicle out as well)."""
-        nxy = math.hypot(nx, ny)
-        rho = nx * (px - pp[0]) + ny * (py - pp[1]) - R * nxy + nz * (pz - top)
-        D = rho + self._lag * (nx * vx + ny * vy + nz * vz - vp * nxy) - margin
-        b2 = self._bxy2 if nz * nz < 1e-6 else (self._bz2 if nxy < 1e-3 else self._bmix2)
-        return D, min(-self._cap(D, b2) + vp * nxy, vmax * nxy + vzmax * nz)
+        lag, T = self._lag, self._T
+        far = self._reach + self._vbound
+        vbn = -self._vbound
+        env = None
+        for R, top, m in ((R0 + infl, top0 + infl, margin), (R0 + sig, top0 + sig, 0.0)):
+            # Signed distance to the cylinder and the direction that leaves it soonest.
+            if pz > top and rh <= R:
+                nx, ny, nz, rho = 0.0, 0.0, 1.0, pz - top
+            elif pz > top:
+                a, bb = rh - R, pz - top
+                rho = math.hypot(a, bb)
+                nx, ny, nz = ex * a / rho, ey * a / rho, bb / rho
+            elif rh < R and top - pz < R - rh:
+                nx, ny, nz, rho = 0.0, 0.0, 1.0, pz - top  # inside, nearer the top
+            else:
+                nx, ny, nz, rho = ex, ey, 0.0, rh - R
+            nxy = math.hypot(nx, ny)
+            D = rho + lag * (nx * vx + ny * vy + nz * vz - vp * nxy) - m
+            lim = None
+            if D < far:
+                b2 = self._bxy2 if nz * nz < 1e-6 else (self._bz2 if nxy < 1e-3 else
+                                                          self._bmix2)
+                b = min(-_cap(D, b2, T) + vp * nxy, vmax * nxy + vzmax * abs(nz))
+                if b > vbn:
+                    lim = (nx, ny, nz, b)
+            if env is None:
+                if lim is None:
+                    return None, None
+                env = lim
+            else:
+                return env, lim
+        return env, None  # not reached
 
     def _escape_plane(self, env, core, cons, px, py, pz, vx, vy, vz, pp, vp, R_env, top_env,
                       margin, R_core, top_core, vmax, vzmax):
@@ -418,21 +432,24 @@ class SafetyFilter:
         pinned against the fence or under the ceiling with the person walking at it).
 
         Any plane that separates the stop point from the (grown) cylinder keeps the
-        vehicle out (see _plane_bound); the nearest-point plane is only the one with the
-        most clearance, and when its normal points through the fence it leaves no command
-        (the half-spaces are anti-parallel) while sliding along the fence, or climbing
-        over the person, would. So a few candidate normals are tried (the nominal one
-        rotated about the vertical by +-20..75 deg and tilted up by 30..90 deg), each
-        scored by its slack: the most n.u any command within the speed limits and the
-        fence and altitude limits can reach, minus the plane's bound. The core's slack
-        counts first (lexicographically), then the envelope's. The winner is taken even
-        while the nominal plane is still feasible, so the vehicle starts sliding early,
-        while it still can. Candidates on which the stop point is already inside the core
-        are refused (no guarantee there). The LP over the disk and the fence half-planes
-        is solved exactly by enumerating its vertices (line-line and line-circle points,
-        plus the disk's own maximiser): at most ~5 half-planes, a closed form is cheaper
-        than any general solver's call overhead (scipy.optimize.linprog takes ~1 ms).
-        Returns (env, core) limits as _person_limit does."""
+        vehicle out: on the plane of unit normal n (nz >= 0) the cylinder's support
+        function h(n) = n_xy.c + R |n_xy| + nz top gives the clearance n.p - h(n), which
+        for the nearest-point normal is the distance _person_limits uses and for any other
+        normal is smaller; the same stopping-distance law on it keeps the stop point on
+        the plane's free side. The nearest plane is only the one with the most clearance,
+        and when its normal points through the fence it leaves no command (the
+        half-spaces are anti-parallel) while sliding along the fence, or climbing over
+        the person, would. So a few candidate normals are tried (the nominal one rotated
+        about the vertical by +-20..75 deg and tilted up by 30..90 deg), each scored by
+        its slack: the most n.u any command within the speed limits and the fence and
+        altitude limits can reach, minus the plane's bound. The core's slack counts
+        first (lexicographically), then the envelope's. Candidates on which the stop
+        point is already inside the core are refused (no guarantee there). The LP over
+        the disk and the fence half-planes is solved exactly by enumerating its vertices
+        (line-line and line-circle points, plus the disk's own maximiser): with at most
+        ~5 half-planes a closed form is cheaper than any general solver's call overhead
+        (scipy.optimize.linprog takes ~1 ms a call). Returns (env, core) limits as
+        _person_limits does."""
         hs = []
         hi_z = vzmax
         for nx, ny, nz, b, kind, _l in cons:
@@ -455,20 +472,19 @@ class SafetyFilter:
                     y = (ax * cb - ab * cx) / det
                     if x * x + y * y <= V2:
                         pts.append((x, y))
-        pts = [(x, y) for x, y in pts
-               if all(nx * x + ny * y >= b - 1e-9 for nx, ny, b in hs)]
-
-        def reach(nx, ny):
-            """max (nx, ny).u over the horizontal feasible region (None: empty)."""
-            nxy = math.hypot(nx, ny)
-            if nxy > 1e-12:
-                k = V / nxy
-                ux, uy = nx * k, ny * k
-                if all(hx * ux + hy * uy >= b - 1e-9 for hx, hy, b in hs):
-                    return V * nxy
-            if not pts:
-                return None if nxy > 1e-12 or hs else 0.0
-            return max(nx * x + ny * y for x, y in pts)
+        feas = []
+        for x, y in pts:
+            for nx, ny, b in hs:
+                if nx * x + ny * y < b - 1e-9:
+                    break
+            else:
+                feas.append((x, y))
+        if not feas:
+            # No vertex: either no line cuts the disk (the whole disk is free) or the fence
+            # limits alone conflict (leave that to the solver).
+            for _hx, _hy, b in hs:
+                if b > -V:
+                    return env, core
 
         n0 = core[:3] if core is not None else env[:3]
         ex, ey = n0[0], n0[1]
@@ -479,36 +495,67 @@ class SafetyFilter:
             ex, ey = px - pp[0], py - pp[1]
             exy = math.hypot(ex, ey)
             ex, ey = (ex / exy, ey / exy) if exy > 1e-9 else (1.0, 0.0)
-        cands = [n0]
+        # (nx, ny, nz, |n_xy|), the nominal first (it wins ties)
+        cands = [(n0[0], n0[1], n0[2], math.hypot(n0[0], n0[1]))]
         for ca, sa in _ROTATIONS:
-            cands.append((ca * ex - sa * ey, sa * ex + ca * ey, 0.0))
+            cands.append((ca * ex - sa * ey, sa * ex + ca * ey, 0.0, 1.0))
         for ce, se in _TILTS:
-            cands.append((ce * ex, ce * ey, se))
+            cands.append((ce * ex, ce * ey, se, ce))
+        dxp, dyp = px - pp[0], py - pp[1]
+        dzc, dze = pz - top_core, pz - top_env
+        lag, T = self._lag, self._T
+        bxy2, bz2, bmix2 = self._bxy2, self._bz2, self._bmix2
         best = None
-        best_score = (-math.inf, -math.inf)
-        pb = self._plane_bound
+        best_c = best_e = -math.inf
         D0 = None
         for n in cands:
-            nx, ny, nz = n
-            r = reach(nx, ny)
-            if r is None:
-                return env, core  # the fence limits alone conflict: leave it to the solver
+            nx, ny, nz, nxy = n
+            # the most n.u the limits allow (the disk's maximiser if the fence lets it be)
+            r = -math.inf
+            if nxy > 1e-12:
+                k = V / nxy
+                ux, uy = nx * k, ny * k
+                for hx, hy, b in hs:
+                    if hx * ux + hy * uy < b - 1e-9:
+                        break
+                else:
+                    r = V * nxy
+            if r == -math.inf:
+                if feas:
+                    for x, y in feas:
+                        t = nx * x + ny * y
+                        if t > r:
+                            r = t
+                else:
+                    r = 0.0  # nxy = 0 and no fence half-plane
             r += nz * hi_z
-            Dc, bc = pb(nx, ny, nz, px, py, pz, vx, vy, vz, pp, vp, R_core, top_core, 0.0,
-                        vmax, vzmax)
+            base = nx * dxp + ny * dyp
+            w = lag * (nx * vx + ny * vy + nz * vz - vp * nxy)
+            b2 = bxy2 if nz * nz < 1e-6 else (bz2 if nxy < 1e-3 else bmix2)
+            bmax = vmax * nxy + vzmax * nz
+            Dc = base - R_core * nxy + nz * dzc + w
             if D0 is None:
                 D0 = Dc
             elif Dc < 0.0 and Dc < D0:
                 continue  # this plane does not separate the stop point from the core
-            _De, be = pb(nx, ny, nz, px, py, pz, vx, vy, vz, pp, vp, R_env, top_env, margin,
-                         vmax, vzmax)
+            bc = -_cap(Dc, b2, T) + vp * nxy
+            if bmax < bc:
+                bc = bmax
             sc = r - bc
-            score = (sc if sc < 0.0 else 0.0, r - be)
-            if score > best_score:
-                best_score, best, b_env, b_core = score, n, be, bc
-        if best is n0 or best is None:
+            if sc > 0.0:
+                sc = 0.0
+            if sc < best_c:
+                continue
+            De = base - R_env * nxy + nz * dze + w - margin
+            be = -_cap(De, b2, T) + vp * nxy
+            if bmax < be:
+                be = bmax
+            se = r - be
+            if sc > best_c or se > best_e:
+                best_c, best_e, best, b_env, b_core = sc, se, n, be, bc
+        if best is cands[0] or best is None:
             return env, core
-        nx, ny, nz = best
+        nx, ny, nz, _nxy = best
         vb = -self._vbound
         return ((nx, ny, nz, b_env) if b_env > vb else None,
                 (nx, ny, nz, b_core) if b_core > vb else None)
@@ -521,7 +568,6 @@ class SafetyFilter:
                teammates: Sequence[tuple[DroneState, float]],
                person: PersonEstimate | None) -> tuple[VelocityCommand, list[Intervention]]:
         """Return the safe command (heading frame, like ``cmd``) and the interventions."""
-        c = self.cfg
         t_out = now if isinstance(now, (int, float)) and _isfinite(now) else 0.0
         try:
             px, py, pz = own.position_enu_m
@@ -550,6 +596,11 @@ class SafetyFilter:
         if not ok:
             return self._hold(t_out, "non-finite input (own state, command, teammate or "
                                      "person)")
+        # The config's numbers as locals: one tuple unpack instead of an attribute lookup
+        # each (measured: the lookups were a tenth of the cost of a typical call).
+        (wmax, vmax, vzmax, pot_on, gain, clamp, push, tmax_age, nthr, ninf, pthr, pinf,
+         alt_m, fence_m, share, dmin, sep_m, pmax, phead, pabove, rko, pstdk, pmargin, rxy,
+         rz_, passes, T) = self._k
 
         out: list[Intervention] = []
         cy, sy = math.cos(yaw), math.sin(yaw)
@@ -558,13 +609,10 @@ class SafetyFilter:
         uz = hz
 
         # --- yaw rate and speed limits -------------------------------------------
-        wmax = c.max_yaw_rate_rad_s
         if wr > wmax or wr < -wmax:
             w2 = wmax if wr > 0 else -wmax
             out.append(_iv(YAW_RATE, abs(wr - w2), self._d_yaw))
             wr = w2
-        vmax = c.max_speed_xy_m_s
-        vzmax = c.max_speed_z_m_s
         sp = math.hypot(ux, uy)
         if sp > vmax:
             k = vmax / sp
@@ -577,29 +625,24 @@ class SafetyFilter:
             uz = z2
 
         # --- soft push: the reference's potential field --------------------------
-        if c.potential_enabled:
+        if pot_on:
             fx = fy = fz = 0.0
-            gain, clamp = c.potential_gain, c.potential_clamp
-            push = c.potential_max_push_m_s / clamp
             for tp, tv, ta, _id in tm:
-                a_ = ta if 0.0 < ta < c.teammate_max_age_s else (0.0 if ta <= 0.0 else
-                                                                  c.teammate_max_age_s)
+                a_ = ta if 0.0 < ta < tmax_age else (0.0 if ta <= 0.0 else tmax_age)
                 dx = px - tp[0] - tv[0] * a_
                 dy = py - tp[1] - tv[1] * a_
                 dz = pz - tp[2] - tv[2] * a_
                 d = _sqrt(dx * dx + dy * dy + dz * dz)
-                if d < c.neighbour_d_thr_m and d > 1e-9:
-                    f = potential(d, c.neighbour_d_thr_m, c.neighbour_d_inf_m, gain, clamp)
-                    f *= push / d
+                if d < nthr and d > 1e-9:
+                    f = potential(d, nthr, ninf, gain, clamp) * (push / d)
                     fx += f * dx
                     fy += f * dy
                     fz += f * dz
             if person is not None:
                 dx, dy, dz = px - pp[0], py - pp[1], pz - pp[2]
                 d = _sqrt(dx * dx + dy * dy + dz * dz)
-                if d < c.person_d_thr_m and d > 1e-9:
-                    f = potential(d, c.person_d_thr_m, c.person_d_inf_m, gain, clamp)
-                    f *= push / d
+                if d < pthr and d > 1e-9:
+                    f = potential(d, pthr, pinf, gain, clamp) * (push / d)
                     fx += f * dx
                     fy += f * dy
                     fz += f * dz
@@ -608,36 +651,50 @@ class SafetyFilter:
                 uy += fy
                 uz += fz
                 out.append(_iv(POTENTIAL, _sqrt(fx * fx + fy * fy + fz * fz),
-                                        "repulsive push"))
+                               "repulsive push"))
 
         # --- constraints: n.u >= bound (n unit, away from the limit) ---------------
         lag = self._lag
-        qz = pz + lag * vz  # stop point height
         cons: list[tuple[float, float, float, float, str, str]] = []
         vb = -self._vbound
-        bxy2, bz2 = self._bxy2, self._bz2
-        cap = self._cap
+        bxy2 = self._bxy2
+        cap = _cap
 
         fence = self.fence
         if fence is not None:
-            m = c.altitude_margin_m
+            qz = pz + lag * vz  # stop point height
+            bz2 = self._bz2
             vzb = self._vzbound
-            D = fence.max_alt_m - qz - m
-            b = min(-cap(D, bz2), vzmax)  # pushing back is limited to the climb rate
+            # (the stopping-distance cap written out: this runs every tick)
+            D = self._alt_hi - qz - alt_m
+            if D >= 0.0:
+                s_, t_ = _sqrt(bz2 * D), D / T
+                b = -(t_ if t_ < s_ else s_)
+            else:
+                s_, t_ = _sqrt(-bz2 * D), -D / T
+                b = t_ if t_ < s_ else s_
+            if b > vzmax:
+                b = vzmax  # pushing back is limited to the climb rate
             if b > vzb:
                 cons.append((0.0, 0.0, -1.0, b, ALTITUDE, "max altitude"))
-            D = qz - fence.min_alt_m - m
-            b = min(-cap(D, bz2), vzmax)
+            D = qz - self._alt_lo - alt_m
+            if D >= 0.0:
+                s_, t_ = _sqrt(bz2 * D), D / T
+                b = -(t_ if t_ < s_ else s_)
+            else:
+                s_, t_ = _sqrt(-bz2 * D), -D / T
+                b = t_ if t_ < s_ else s_
+            if b > vzmax:
+                b = vzmax
             if b > vzb:
                 cons.append((0.0, 0.0, 1.0, b, ALTITUDE, "min altitude"))
-            vb_xy = self._vxybound
             inside, near_segs, near_circles = self._grid.cell(px, py)
             if inside < 0:
                 inside = self._inside(px, py)
             if inside:
-                m = c.fence_margin_m
+                vb_xy = self._vxybound
                 reach = self._reach_fence
-                for ax, ay, dx, dy, iL2, flip, _my, _ext, nx0, ny0, label in near_segs:
+                for ax, ay, dx, dy, iL2, flip, nx0, ny0, label in near_segs:
                     t = ((px - ax) * dx + (py - ay) * dy) * iL2
                     mid = 0.0 < t < 1.0
                     t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
@@ -651,35 +708,40 @@ class SafetyFilter:
                         nx, ny = rx / rho, ry / rho
                     else:
                         nx, ny = nx0, ny0
-                    D = rho + lag * (nx * vx + ny * vy) - m
+                    D = rho + lag * (nx * vx + ny * vy) - fence_m
                     if D > reach:
                         continue
-                    b = -cap(D, bxy2)
+                    if D >= 0.0:
+                        s_, t_ = _sqrt(bxy2 * D), D / T
+                        b = -(t_ if t_ < s_ else s_)
+                    else:
+                        s_, t_ = _sqrt(-bxy2 * D), -D / T
+                        b = t_ if t_ < s_ else s_
                     if b > vb_xy:
                         cons.append((nx, ny, 0.0, b, FENCE, label))
                 for k, ccx, ccy, r in near_circles:
                     rx, ry = px - ccx, py - ccy
                     dc = math.hypot(rx, ry)
                     nx, ny = (rx / dc, ry / dc) if dc > 1e-9 else (1.0, 0.0)
-                    D = dc - r + lag * (nx * vx + ny * vy) - m
-                    b = -cap(D, bxy2)
+                    D = dc - r + lag * (nx * vx + ny * vy) - fence_m
+                    b = -cap(D, bxy2, T)
                     if b > vb_xy:
                         cons.append((nx, ny, 0.0, b, FENCE, f"exclusion circle {k}"))
             else:
                 out.append(_iv(FENCE_BREACH, 0.0, "outside the fence: no horizontal "
-                                                           "fence limits (failsafe)"))
+                                                  "fence limits (failsafe)"))
 
         n_sep = 0
         if tm:
             n_fence = len(cons)
-            share = c.reciprocal_share
-            dmin = c.min_separation_m
             bmix2 = self._bmix2
+            age_rate = self._age_rate
+            far = self._reach + self._vbound
             for j, (tp, tv, ta, tid) in enumerate(tm):
                 age = ta if ta > 0.0 else 0.0
-                if age > c.teammate_max_age_s:
-                    age = c.teammate_max_age_s
-                infl = self._age_rate * age
+                if age > tmax_age:
+                    age = tmax_age
+                infl = age_rate * age
                 # Where the teammate is now if it kept its reported velocity; the keep-out
                 # still grows by max speed x age around that point (it may have done
                 # anything since), but the direction to it is right in the common case
@@ -688,7 +750,7 @@ class SafetyFilter:
                 ry = py - tp[1] - tv[1] * age
                 rz = pz - tp[2] - tv[2] * age
                 rho = _sqrt(rx * rx + ry * ry + rz * rz)
-                if rho - dmin - infl > self._reach + self._vbound:
+                if rho - dmin - infl > far:
                     continue
                 if rho > 1e-9:
                     nx, ny, nz = rx / rho, ry / rho, rz / rho
@@ -698,18 +760,22 @@ class SafetyFilter:
                     first = own_id > tid if ints else j % 2 == 0
                     nx, ny, nz = (1.0, 0.0, 0.0) if first else (-1.0, 0.0, 0.0)
                 w = nx * (vx - tv[0]) + ny * (vy - tv[1]) + nz * (vz - tv[2])
-                D = rho + lag * w - dmin - c.separation_margin_m - infl
+                D = rho + lag * w - dmin - sep_m - infl
                 b2 = bxy2 if nz * nz < 1e-6 else bmix2
-                b = min(-share * cap(D, b2), vmax * math.hypot(nx, ny) + vzmax * abs(nz))
+                b = -share * cap(D, b2, T)
+                bm = vmax * math.hypot(nx, ny) + vzmax * abs(nz)
+                if bm < b:
+                    b = bm
                 label = (j, age)  # formatted only if the limit acts
                 if rho < dmin + infl:
-                    cons.append((nx, ny, nz, max(b, 0.0), SEPARATION_HARD, label))
+                    cons.append((nx, ny, nz, b if b >= 0.0 else 0.0, SEPARATION_HARD, label))
                 elif b > vb:
                     cons.append((nx, ny, nz, b, SEPARATION, label))
             # Projection order = priority, the last wins a conflict: separation first, then
             # the person envelope, the fence (a drone pinned against it keeps it; the
             # teammate's own half of the separation still opens the gap), the person core.
-            cons = cons[n_fence:] + cons[:n_fence]
+            if n_fence:
+                cons = cons[n_fence:] + cons[:n_fence]
             n_sep = len(cons) - n_fence
 
         if person is not None:
@@ -717,20 +783,18 @@ class SafetyFilter:
             if page < 0.0:
                 page = 0.0
             pvs = math.hypot(pv[0], pv[1])
-            vp = c.person_max_speed_m_s if c.person_max_speed_m_s > pvs else pvs
+            vp = pmax if pmax > pvs else pvs
             sig = pstd if _isfinite(pstd) and pstd > 0.0 else 0.0
-            top0 = pp[2] + c.person_head_above_estimate_m + c.keepout_height_above_head_m
-            R0 = c.keepout_radius_m + vp * page
+            top0 = pp[2] + phead + pabove
+            R0 = rko + vp * page
             # Two layers. The envelope (margin + k sigma) yields to the fence: pinned
             # against the fence by an estimate that merely might charge, the drone keeps
             # the fence. The core (the configured cylinder + 1 sigma + staleness, still
             # assuming the person may close at full speed) wins over everything.
-            infl = c.person_std_k * sig
-            env = self._person_limit(px, py, pz, vx, vy, vz, pp, vp, R0 + infl, top0 + infl,
-                                     c.person_margin_m, vmax, vzmax)
+            infl = pstdk * sig
+            env, core = self._person_limits(px, py, pz, vx, vy, vz, pp, vp, R0, top0, infl,
+                                            sig, pmargin, vmax, vzmax)
             if env is not None:
-                core = self._person_limit(px, py, pz, vx, vy, vz, pp, vp, R0 + sig,
-                                          top0 + sig, 0.0, vmax, vzmax)
                 if n_sep < len(cons):
                     # Does the keep-out push through a fence or altitude limit? A cheap
                     # upper bound of the envelope's slack (the most e.u a command can
@@ -752,15 +816,14 @@ class SafetyFilter:
                     if reach_xy + ez * hi_z - be < _ESCAPE_SLACK_M_S:
                         env, core = self._escape_plane(
                             env, core, cons[n_sep:], px, py, pz, vx, vy, vz, pp, vp,
-                            R0 + infl, top0 + infl, c.person_margin_m, R0 + sig,
-                            top0 + sig, vmax, vzmax)
+                            R0 + infl, top0 + infl, pmargin, R0 + sig, top0 + sig, vmax,
+                            vzmax)
                 if env is not None:
                     cons.insert(n_sep, (*env, PERSON, (-1, page)))
                 if core is not None:
                     cons.append((*core, PERSON, (-2, page)))
 
         # --- accel shaping ball ----------------------------------------------------
-        rxy, rz_ = c.shaping_radius_xy_m_s, c.shaping_radius_z_m_s
         ex_, ey_ = ux - vx, uy - vy
         e = math.hypot(ex_, ey_)
         shaped = 0.0
@@ -791,12 +854,19 @@ class SafetyFilter:
             return self._finish(t_out, ux, uy, uz, wr, cy, sy, out)
 
         # --- cyclic projection onto the half-spaces ---------------------------------
+        # The first pass usually finds nothing to cut (limits near but not binding): then
+        # the command stands and no limit has acted.
+        for nx, ny, nz, b, _k, _l in cons:
+            if b - (nx * ux + ny * uy + nz * uz) > 1e-12:
+                break
+        else:
+            return self._finish(t_out, ux, uy, uz, wr, cy, sy, out)
         amounts = [0.0] * len(cons)
-        passes = c.projection_passes
         u0 = (ux, uy, uz)
         for it in range(passes + 4):
             moved = False
-            for i, (nx, ny, nz, b, _k, _l) in enumerate(cons):
+            i = 0
+            for nx, ny, nz, b, _k, _l in cons:
                 viol = b - (nx * ux + ny * uy + nz * uz)
                 if viol > 1e-12:
                     ux += viol * nx
@@ -804,6 +874,7 @@ class SafetyFilter:
                     uz += viol * nz
                     amounts[i] += viol
                     moved = True
+                i += 1
             if not moved:
                 break
             if it < passes:
@@ -817,10 +888,11 @@ class SafetyFilter:
                 elif uz < -vzmax:
                     uz = -vzmax
         worst = 0.0
-        for nx, ny, nz, b, _k, _l in cons:
-            viol = b - (nx * ux + ny * uy + nz * uz)
-            if viol > worst:
-                worst = viol
+        if moved:  # (else the last pass found every limit met)
+            for nx, ny, nz, b, _k, _l in cons:
+                viol = b - (nx * ux + ny * uy + nz * uz)
+                if viol > worst:
+                    worst = viol
         if worst > 1e-6:
             # Cyclic projection converges slowly in narrow wedges: solve the projection
             # exactly on the few limits that acted (the optimum of a 3-D projection has at
@@ -829,13 +901,16 @@ class SafetyFilter:
             if sol is not None:
                 (ux, uy, uz), amounts = sol
                 worst = 0.0
-        for i, (_nx, _ny, _nz, _b, kind, label) in enumerate(cons):
-            if amounts[i] > 0.0:
+        i = 0
+        for _nx, _ny, _nz, _b, kind, label in cons:
+            a = amounts[i]
+            i += 1
+            if a > 0.0:
                 if label.__class__ is tuple:
                     j, age = label
                     label = (f"teammate {j} (age {age:.2f} s)" if j >= 0 else
                              f"person {'envelope' if j == -1 else 'core'} (age {age:.2f} s)")
-                out.append(_iv(kind, amounts[i], label))
+                out.append(_iv(kind, a, label))
         if worst > 1e-6:
             out.append(_iv(INFEASIBLE, worst, "limits conflict; the person keep-out core, "
                                               "then the fence won"))
