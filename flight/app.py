@@ -107,6 +107,7 @@ class FlightApp:
         self.action_tasks: list[asyncio.Task] = []  # failsafe / end actions on vehicles
         self.tick_late: list[float] = []  # lateness of every tick (s, clock time), bounded
         self.tick_wall: list[float] = []  # wall-clock processing time per tick (s)
+        self.tick_cpu: list[float] = []  # the loop thread's CPU time per tick (s)
         self.watchdog: Watchdog | None = None
         self.obs_spec = None
         self.altitude_band = None
@@ -473,7 +474,7 @@ class FlightApp:
                     k += skip
                 if len(self.tick_late) < 200_000:
                     self.tick_late.append(late)
-                w0 = time.perf_counter()
+                w0, c0 = time.perf_counter(), time.thread_time()
                 flying = [d for d in self.drones if d.phase == "track"]
                 if not flying:
                     break
@@ -489,6 +490,7 @@ class FlightApp:
                         self.action_tasks.append(asyncio.create_task(self._resume(dr)))
                 if len(self.tick_wall) < 200_000:
                     self.tick_wall.append(time.perf_counter() - w0)
+                    self.tick_cpu.append(time.thread_time() - c0)
                 for dr in flying:  # full log row groups go to their writer threads now,
                     if dr.log is not None and dr.log.due:  # while the loop has time
                         dr.log.flush()

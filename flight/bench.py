@@ -13,7 +13,8 @@ included). ``--vehicles kinematic`` flies in-process vehicles. The figure to com
 the 5 ms target is p99 jitter with 10 drones; an empty asyncio loop at the same rate is
 measured too, as the machine's own baseline, and the load average is reported: on a
 shared machine compare the cases with that baseline and with the tick's own work time
-(``tick_work_*``: the CPU-bound part the app controls), not only with the 5 ms.
+(``tick_work_*`` wall time, ``tick_cpu_*`` the loop thread's CPU time in the tick: what the
+app costs, whatever the machine's load), not only with the 5 ms.
 
 Per case: ``jitter_*`` is the tick's wake-up lateness; ``tick_out_*`` the lateness of the
 moment the commands are handed to the links (wake-up lateness + tick work);
@@ -81,7 +82,13 @@ def bench_case(n: int, duration_s: float, rate_hz: float, workdir: Path,
     fence = Geofence(inclusion_polygons=(((-40, -40), (40, -40), (40, 40), (-40, 40)),),
                      max_alt_m=20.0)
     # (the SITL's default vehicles stand on an 8 m circle; the fence is not uploaded here)
-    app = FlightApp(cfg, clock=clock, fence=fence, person_source=Person(), say=lambda s: None)
+    said: list[str] = []  # kept for the result: why a case did not fly, if it did not
+
+    def say(msg: str) -> None:
+        if len(said) < 1000:
+            said.append(msg)
+
+    app = FlightApp(cfg, clock=clock, fence=fence, person_source=Person(), say=say)
     marks = {}
     sitl = None
     if vehicles == "sitl":
@@ -113,6 +120,7 @@ def bench_case(n: int, duration_s: float, rate_hz: float, workdir: Path,
             except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired
                 sitl.kill()
     warm = max(1, int(rate_hz))  # the first second warms caches and lazy imports: left out
+    cpu_tick = np.asarray(app.tick_cpu[warm:]) * 1e3
     late = np.asarray(app.tick_late[warm:]) * 1e3
     work = np.asarray(app.tick_wall[warm:]) * 1e3
     out_late = np.asarray([a + b for a, b in zip(late, work)])
@@ -130,11 +138,14 @@ def bench_case(n: int, duration_s: float, rate_hz: float, workdir: Path,
         "jitter_p99_ms": float(np.percentile(late, 99)) if len(late) else math.nan,
         "jitter_max_ms": float(late.max()) if len(late) else math.nan,
         "tick_work_p50_ms": pct(work, 50), "tick_work_p99_ms": pct(work, 99),
+        "tick_cpu_p50_ms": pct(cpu_tick, 50), "tick_cpu_p99_ms": pct(cpu_tick, 99),
         "tick_out_p50_ms": pct(out_late, 50), "tick_out_p99_ms": pct(out_late, 99),
         "setpoint_latency_p50_ms": pct(sends, 50), "setpoint_latency_p99_ms": pct(sends, 99),
         "setpoint_timeouts": int(sum(getattr(d.link, "setpoint_timeouts", 0) for d in app.drones)),
         "gc_max_pause_ms": 1e3 * max(app.gc_pauses, default=0.0),
         "cpu_per_drone_pct": 100.0 * cpu / max(wall, 1e-9) / n,
+        "problems": [m for m in said if any(w in m for w in (
+            "REFUSED", "WATCHDOG", "failsafe", "link_lost", "failed"))][:5],
         "vehicles": ("PX4-like SITL (kinematic physics, separate process) via MAVSDK 4"
                      if vehicles == "sitl" else "kinematic (in-process)"),
     }
@@ -185,8 +196,9 @@ def run(args) -> int:
                   f"{r['jitter_p50_ms']:.2f} ms, p99 {r['jitter_p99_ms']:.2f} ms, max "
                   f"{r['jitter_max_ms']:.2f} ms; tick work p50 {r['tick_work_p50_ms']:.2f} / "
                   f"p99 {r['tick_work_p99_ms']:.2f} ms; commands out p99 "
-                  f"{r['tick_out_p99_ms']:.2f} ms; setpoint latency p99 "
+                  f"{r['tick_out_p99_ms']:.2f} ms; tick CPU p50 {r['tick_cpu_p50_ms']:.2f} / p99 "
+                  f"{r['tick_cpu_p99_ms']:.2f} ms; setpoint latency p99 "
                   f"{r['setpoint_latency_p99_ms']:.2f} ms; GC max {r['gc_max_pause_ms']:.1f} ms; "
                   f"CPU/drone {r['cpu_per_drone_pct']:.1f} %; missed {r['missed_ticks']}; "
-                  f"exit {r['exit_code']}")
+                  f"exit {r['exit_code']}" + (f" ({r['problems'][0]})" if r["problems"] else ""))
     return 0 if all(r["exit_code"] == 0 for r in results) else 1

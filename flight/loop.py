@@ -107,9 +107,12 @@ class FlightLoop:
 
     # ---------------------------------------------------------------- observation
     def observe(self, own: DroneState, teammates: Sequence[tuple[DroneState, float]],
-                person: PersonEstimate) -> np.ndarray | None:
+                person: PersonEstimate, finite_mates: list[DroneState] | None = None
+                ) -> np.ndarray | None:
         k = self.obs_spec.num_neighbours
-        nbr = [s for s, _ in teammates if s.is_finite() and s.drone_id != own.drone_id]
+        if finite_mates is None:
+            finite_mates = [s for s, _ in teammates if s.is_finite()]
+        nbr = [s for s in finite_mates if s.drone_id != own.drone_id]
         if len(nbr) < k:
             return None
         if len(nbr) > k:  # the k nearest (horizontally), as the observation layout sorts
@@ -150,18 +153,30 @@ class FlightLoop:
         reasons: list[str] = []
         own, person = inp.own, inp.person
         obs = None
-        if own is None or not own.is_finite():
+        # Each state's finiteness is checked once per tick (it was ~20 checks per drone).
+        mates = [s for s, _ in inp.teammates if s.is_finite()]
+        self._tick_cache = (inp, own is not None and own.is_finite(), mates)
+        if not self._tick_cache[1]:
             self.counters.bad_state += 1
             reasons.append("no valid own state")
         elif person is None or not person.is_finite():
             reasons.append("no person")
         else:
-            obs = self.observe(own, inp.teammates, person)
+            obs = self.observe(own, inp.teammates, person, mates)
             if obs is None or not np.all(np.isfinite(obs)):
                 self.counters.bad_obs += 1
                 reasons.append("observation incomplete (teammate missing)")
                 obs = None
         return obs, reasons
+
+    def _finite(self, inp: TickInputs) -> tuple[bool, list[DroneState]]:
+        """(own state finite, finite teammates) of this tick, from :meth:`begin`."""
+        cache = getattr(self, "_tick_cache", None)
+        if cache is not None and cache[0] is inp:
+            return cache[1], cache[2]
+        own = inp.own
+        return (own is not None and own.is_finite(),
+                [s for s, _ in inp.teammates if s.is_finite()])
 
     def complete(self, inp: TickInputs, obs, reasons: list[str], result) -> TickOutput:
         """Second half: ``result`` is the policy's (actions, ok) for this drone's row, an
@@ -170,6 +185,7 @@ class FlightLoop:
         c = self.counters
         interventions: list = []
         own, person = inp.own, inp.person
+        own_ok, mates = self._finite(inp)
         action = np.full(4, math.nan)
         cmd = _zero(now)
         policy_ok = False
@@ -216,7 +232,7 @@ class FlightLoop:
                 reasons.append("policy output invalid")
         # The safety layer has the last word on every command, including a zero one.
         filtered = cmd
-        if self.safety is not None and own is not None and own.is_finite():
+        if self.safety is not None and own_ok:
             try:
                 filtered, interventions = self.safety.filter(now, own, cmd, list(inp.teammates),
                                                              person)
@@ -228,7 +244,7 @@ class FlightLoop:
                 filtered, interventions = _zero(now), []
         c.interventions += len(interventions)
         fence_d = math.nan
-        if self.fence_distance is not None and own is not None and own.is_finite():
+        if self.fence_distance is not None and own_ok:
             try:
                 fence_d = float(self.fence_distance(own.position_enu_m))
             except Exception:
@@ -273,7 +289,7 @@ class FlightLoop:
                     hold = VelocityCommand(now, (0.0, 0.0, 0.0), float(rate))
                     reasons.append("person lost: hold and search")
             filtered = hold
-            if self.safety is not None and own is not None and own.is_finite():
+            if self.safety is not None and own_ok:
                 try:
                     f2, iv2 = self.safety.filter(now, own, hold, list(inp.teammates), person)
                     if f2.is_finite():
@@ -283,26 +299,25 @@ class FlightLoop:
                     c.filter_fail += 1
                     reasons.append(f"safety filter failed on hold ({type(e).__name__})")
         row = self._row(inp, obs, action, cmd, filtered, policy_ok, fs, reasons, interventions,
-                        person_age, fence_d)
+                        person_age, fence_d, own_ok, mates)
         return TickOutput(filtered, fs, reasons, interventions, row)
 
     # ---------------------------------------------------------------- log row
     def _row(self, inp, obs, action, cmd, filtered, policy_ok, fs, reasons, interventions,
-             person_age, fence_d) -> dict:
+             person_age, fence_d, own_ok, mates) -> dict:
         nan3 = (math.nan, math.nan, math.nan)
         own, person = inp.own, inp.person
         p = own.position_enu_m if own is not None else nan3
         v = own.velocity_enu_m_s if own is not None else nan3
         q = person.position_enu_m if person is not None else nan3
         qv = person.velocity_enu_m_s if person is not None else nan3
-        if own is not None and own.is_finite() and policy_ok:
+        if own_ok and policy_ok:
             wp, wyaw = action_to_waypoint(action[None, :], np.array([p]), np.array([own.yaw_rad]),
                                           self.dt_s)
             wp, wyaw = wp[0], float(wyaw[0])
         else:
             wp, wyaw = nan3, math.nan
-        mates = [s for s, _ in inp.teammates if s.is_finite()]
-        if own is not None and own.is_finite() and mates:
+        if own_ok and mates:
             sep = min(math.dist(p, s.position_enu_m) for s in mates)
         else:
             sep = math.nan
@@ -323,7 +338,7 @@ class FlightLoop:
             "teammate_max_age_s": max(ages) if ages else math.nan,
             "min_teammate_dist_m": sep,
             "fence_distance_m": fence_d,
-            "obs": [float(x) for x in obs[0]] if obs is not None else [],
+            "obs": obs[0].tolist() if obs is not None else [],
             "action_vx_m_s": action[0], "action_vy_m_s": action[1], "action_vz_m_s": action[2],
             "action_yaw_rate_rad_s": action[3],
             "waypoint_e_m": wp[0], "waypoint_n_m": wp[1], "waypoint_u_m": wp[2],
