@@ -45,6 +45,7 @@ from aircap.flight.loop import (
     TERMINATE,
     FlightLoop,
     TickInputs,
+    begin_batch,
 )
 from aircap.flight.watchdog import Watchdog
 
@@ -539,7 +540,7 @@ class FlightApp:
         """One tick of every tracking drone, with one batched policy call for all of them
         (one onnxruntime run instead of one per drone)."""
         inps = [self._inputs(dr, now) for dr in flying]
-        begun = [dr.core.begin(inp) for dr, inp in zip(flying, inps)]
+        begun = begin_batch([dr.core for dr in flying], inps)
         rows = [i for i, (obs, _) in enumerate(begun) if obs is not None]
         results: list = [None] * len(flying)
         if rows:

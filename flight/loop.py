@@ -106,12 +106,11 @@ class FlightLoop:
         self._obs = np.zeros((1, self.obs_spec.dim))
 
     # ---------------------------------------------------------------- observation
-    def observe(self, own: DroneState, teammates: Sequence[tuple[DroneState, float]],
-                person: PersonEstimate, finite_mates: list[DroneState] | None = None
-                ) -> np.ndarray | None:
+    def _obs_parts(self, own: DroneState, person: PersonEstimate,
+                   finite_mates: Sequence[DroneState]) -> tuple | None:
+        """The observation's inputs for :func:`aircap.core.contracts.build_observation` (one
+        row), or None when teammates are missing."""
         k = self.obs_spec.num_neighbours
-        if finite_mates is None:
-            finite_mates = [s for s, _ in teammates if s.is_finite()]
         nbr = [s for s in finite_mates if s.drone_id != own.drone_id]
         if len(nbr) < k:
             return None
@@ -119,14 +118,18 @@ class FlightLoop:
             ox, oy = own.position_enu_m[0], own.position_enu_m[1]
             nbr.sort(key=lambda s: (s.position_enu_m[0] - ox) ** 2 + (s.position_enu_m[1] - oy) ** 2)
             nbr = nbr[:k]
-        kw = {}
-        if k:
-            kw = {"nbr_pos": np.array([[s.position_enu_m for s in nbr]]),
-                  "nbr_yaw": np.array([[s.yaw_rad for s in nbr]])}
-        build_observation(self.obs_spec, np.array([own.position_enu_m]), np.array([own.yaw_rad]),
-                          np.array([person.position_enu_m]), np.array([person.velocity_enu_m_s]),
-                          np.array([person.yaw_rad]), out=self._obs, **kw)
-        return self._obs
+        return (own.position_enu_m, own.yaw_rad, person.position_enu_m, person.velocity_enu_m_s,
+                person.yaw_rad, [s.position_enu_m for s in nbr], [s.yaw_rad for s in nbr])
+
+    def observe(self, own: DroneState, teammates: Sequence[tuple[DroneState, float]],
+                person: PersonEstimate, finite_mates: list[DroneState] | None = None
+                ) -> np.ndarray | None:
+        if finite_mates is None:
+            finite_mates = [s for s, _ in teammates if s.is_finite()]
+        parts = self._obs_parts(own, person, finite_mates)
+        if parts is None:
+            return None
+        return _build(self.obs_spec, [parts], self._obs)
 
     # ---------------------------------------------------------------- tick
     def tick(self, inp: TickInputs) -> TickOutput:
@@ -149,10 +152,13 @@ class FlightLoop:
 
     def begin(self, inp: TickInputs) -> tuple[np.ndarray | None, list[str]]:
         """First half of a tick: the observation (1, D) to give the policy, or None."""
+        return begin_batch([self], [inp])[0]
+
+    def _prepare(self, inp: TickInputs) -> tuple[tuple | None, list[str]]:
         self.counters.ticks += 1
         reasons: list[str] = []
         own, person = inp.own, inp.person
-        obs = None
+        parts = None
         # Each state's finiteness is checked once per tick (it was ~20 checks per drone).
         mates = [s for s, _ in inp.teammates if s.is_finite()]
         self._tick_cache = (inp, own is not None and own.is_finite(), mates)
@@ -162,12 +168,14 @@ class FlightLoop:
         elif person is None or not person.is_finite():
             reasons.append("no person")
         else:
-            obs = self.observe(own, inp.teammates, person, mates)
-            if obs is None or not np.all(np.isfinite(obs)):
-                self.counters.bad_obs += 1
-                reasons.append("observation incomplete (teammate missing)")
-                obs = None
-        return obs, reasons
+            parts = self._obs_parts(own, person, mates)
+            if parts is None:
+                self._bad_obs(reasons)
+        return parts, reasons
+
+    def _bad_obs(self, reasons: list[str]) -> None:
+        self.counters.bad_obs += 1
+        reasons.append("observation incomplete (teammate missing)")
 
     def _finite(self, inp: TickInputs) -> tuple[bool, list[DroneState]]:
         """(own state finite, finite teammates) of this tick, from :meth:`begin`."""
@@ -358,3 +366,41 @@ class FlightLoop:
                 f"{getattr(i, 'kind', '?')}:{getattr(i, 'amount', math.nan):.3g}"
                 for i in interventions),
         }
+
+
+def _build(spec: ObservationSpec, parts: list[tuple], out: np.ndarray | None = None) -> np.ndarray:
+    """One build_observation call for the rows ``parts`` (see FlightLoop._obs_parts)."""
+    k = spec.num_neighbours
+    kw = {}
+    if k:
+        kw = {"nbr_pos": np.array([p[5] for p in parts]), "nbr_yaw": np.array([p[6] for p in parts])}
+    return build_observation(spec, np.array([p[0] for p in parts]), np.array([p[1] for p in parts]),
+                             np.array([p[2] for p in parts]), np.array([p[3] for p in parts]),
+                             np.array([p[4] for p in parts]), out=out, **kw)
+
+
+def begin_batch(cores: Sequence[FlightLoop], inps: Sequence[TickInputs]
+                ) -> list[tuple[np.ndarray | None, list[str]]]:
+    """:meth:`FlightLoop.begin` for several drones with one vectorised observation build
+    (numpy's per-call overhead, not the arithmetic, is what an observation costs: one call
+    for ten drones costs about what one drone's did). Rows are (1, D) views, or None."""
+    prepared = [c._prepare(inp) for c, inp in zip(cores, inps)]
+    out: list[tuple[np.ndarray | None, list[str]]] = [(None, r) for _, r in prepared]
+    groups: dict[int, list[int]] = {}
+    for i, (parts, _) in enumerate(prepared):
+        if parts is not None:
+            groups.setdefault(id(cores[i].obs_spec), []).append(i)
+    for idx in groups.values():
+        spec = cores[idx[0]].obs_spec
+        try:
+            obs = _build(spec, [prepared[i][0] for i in idx],
+                         cores[idx[0]]._obs if len(idx) == 1 else None)
+        except Exception:  # noqa: BLE001 - malformed inputs: every drone of the group holds
+            obs = None
+        for j, i in enumerate(idx):
+            row = obs[j:j + 1] if obs is not None else None
+            if row is None or not np.all(np.isfinite(row)):
+                cores[i]._bad_obs(out[i][1])
+                row = None
+            out[i] = (row, out[i][1])
+    return out

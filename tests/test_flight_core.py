@@ -491,3 +491,31 @@ def test_geodetic_to_enu_matches_pymap3d(lat0, lon0, alt0, e, n, u):
     ref = pymap3d.geodetic2enu(lat, lon, alt, lat0, lon0, alt0)
     assert np.allclose(got, [float(x) for x in ref], atol=1e-6, rtol=0)
     assert np.allclose(got, [e, n, u], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("team", [1, 3])
+def test_begin_batch_equals_one_drone_at_a_time(team):
+    """The app's vectorised observation build gives every drone the row (and the reasons and
+    counters) its own begin() gives, drones without a valid state or teammates included."""
+    rng = np.random.default_rng(7)
+    spec = ObservationSpec(team)
+    states = [DroneState(10.0, i + 1, tuple(rng.uniform(-20, 20, 3)), yaw_rad=rng.uniform(-3, 3))
+              for i in range(6)]
+    states[2] = DroneState(10.0, 3, (math.nan, 0.0, 6.0))  # no valid own state
+    person = PersonEstimate(10.0, (1.0, 2.0, 1.0), (0.5, -0.2, 0.0), yaw_rad=0.3)
+    inps = []
+    for i, own in enumerate(states):
+        mates = tuple((s, 0.1) for s in states if s is not own)
+        if i == 4:
+            mates = mates[:1]  # too few teammates for team = 3
+        inps.append(L.TickInputs(10.0, own, 0.0, mates, None if i == 5 else person))
+    single = [_core(spec=spec) for _ in states]
+    batch = [_core(spec=spec) for _ in states]
+    one = [c.begin(inp) for c, inp in zip(single, inps)]
+    many = L.begin_batch(batch, inps)
+    for (o1, r1), (o2, r2), c1, c2 in zip(one, many, single, batch):
+        assert r1 == r2 and c1.counters == c2.counters
+        assert (o1 is None) == (o2 is None)
+        if o1 is not None:
+            assert o2.shape == (1, spec.dim) and np.array_equal(o1, o2)
+    assert sum(o is not None for o, _ in many) == (3 if team == 3 else 4)
