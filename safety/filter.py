@@ -110,6 +110,65 @@ def _cap(D: float, b2: float, T: float) -> float:
     return -min(_sqrt(-b2 * D), -D / T)
 
 
+def _kkt(u0, cons, S, vmax, vzmax):
+    """Projection of u0 on the planes of the limits ``S`` (indices into cons, at most 3),
+    if it is the projection on all of them: multipliers >= 0, every limit met, within the
+    speed limits. Returns (u, amounts) (the multipliers, 0 off S) or None."""
+    k = len(S)
+    ux, uy, uz = u0
+    if k == 1:
+        nx, ny, nz, b = cons[S[0]][:4]
+        lam = (b - (nx * ux + ny * uy + nz * uz),)
+        N = ((nx, ny, nz),)
+    elif k == 2:
+        a = cons[S[0]]
+        c = cons[S[1]]
+        r0 = a[3] - (a[0] * ux + a[1] * uy + a[2] * uz)
+        r1 = c[3] - (c[0] * ux + c[1] * uy + c[2] * uz)
+        g12 = a[0] * c[0] + a[1] * c[1] + a[2] * c[2]  # unit normals: g11 = g22 = 1
+        det = 1.0 - g12 * g12
+        if det < 1e-12:
+            return None
+        lam = ((r0 - g12 * r1) / det, (r1 - g12 * r0) / det)
+        N = (a, c)
+    elif k == 3:
+        a, c, e = cons[S[0]], cons[S[1]], cons[S[2]]
+        r0 = a[3] - (a[0] * ux + a[1] * uy + a[2] * uz)
+        r1 = c[3] - (c[0] * ux + c[1] * uy + c[2] * uz)
+        r2 = e[3] - (e[0] * ux + e[1] * uy + e[2] * uz)
+        b_ = a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
+        c_ = a[0] * e[0] + a[1] * e[1] + a[2] * e[2]
+        f_ = c[0] * e[0] + c[1] * e[1] + c[2] * e[2]
+        # G = [[1, b, c], [b, 1, f], [c, f, 1]]; Cramer's rule
+        c1 = 1.0 - f_ * f_
+        c2 = b_ - f_ * c_
+        c3 = b_ * f_ - c_
+        det = c1 - b_ * c2 + c_ * c3
+        if abs(det) < 1e-12:
+            return None
+        lam = ((r0 * c1 - b_ * (r1 - f_ * r2) + c_ * (r1 * f_ - r2)) / det,
+               ((r1 - f_ * r2) - r0 * c2 + c_ * (b_ * r2 - r1 * c_)) / det,
+               ((r2 - r1 * f_) - b_ * (b_ * r2 - r1 * c_) + r0 * c3) / det)
+        N = (a, c, e)
+    else:
+        return None
+    for l_, n in zip(lam, N):
+        if l_ < -1e-12:
+            return None
+        ux += l_ * n[0]
+        uy += l_ * n[1]
+        uz += l_ * n[2]
+    if ux * ux + uy * uy > (vmax + 1e-9) ** 2 or abs(uz) > vzmax + 1e-9:
+        return None
+    for nx, ny, nz, b, _k, _l in cons:
+        if b - (nx * ux + ny * uy + nz * uz) > 1e-9:
+            return None
+    amounts = [0.0] * len(cons)
+    for l_, i in zip(lam, S):
+        amounts[i] = l_
+    return (ux, uy, uz), amounts
+
+
 def _exact_projection(u0, cons, amounts, vmax, vzmax):
     """Nearest point to u0 satisfying every half-space in ``cons``: tries active sets of
     1, 2 and 3 of the (at most 4) limits that acted most, and returns the first that meets
@@ -877,6 +936,25 @@ class SafetyFilter:
                 i += 1
             if not moved:
                 break
+            if it == 1:
+                # Still moving after two passes: a narrow wedge, where cyclic projection
+                # crawls. Guess the active set (the limits that acted and are tight or cut
+                # now) and solve the projection of u0 on it exactly; if the KKT conditions
+                # hold that is the answer, else the passes go on (and the exact solver
+                # over subsets below takes over).
+                S = []
+                i = 0
+                for nx, ny, nz, b, _k, _l in cons:
+                    if amounts[i] > 0.0 and b - (nx * ux + ny * uy + nz * uz) > -1e-6:
+                        S.append(i)
+                    i += 1
+                if len(S) > 3:
+                    S = sorted(S, key=amounts.__getitem__, reverse=True)[:3]
+                sol = _kkt(u0, cons, S, vmax, vzmax)
+                if sol is not None:
+                    (ux, uy, uz), amounts = sol
+                    moved = False
+                    break
             if it < passes:
                 # Re-apply the speed limits between passes (the half-spaces come last).
                 sp = math.hypot(ux, uy)
