@@ -1131,7 +1131,9 @@ def multiview_numpy(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos
 # fixed count per view whatever the data. ``SceneNoise.draw`` draws the same numbers into
 # arrays, which ``scene_errors`` also accepts and ``scene_errors_reference`` replays
 # through the separate functions: tests/test_mocap.py checks all three agree.
-@njit(cache=True, fastmath={"contract", "arcp"})
+# error_model="numpy": a float division by zero gives inf / NaN instead of raising, so
+# no check and branch at every division (the divisors here are guarded or nonzero).
+@njit(cache=True, fastmath={"contract", "arcp"}, error_model="numpy")
 def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_tri, do_mv,
                     src, rng, st, sv_root, sv_art, det_noise, det_u01, mv_root, mv_art,
                     sv_j, sv_w, tri_j, mv_j, mv_w, do_view, vw_dpx, vw_fully, vw_partly):
