@@ -326,7 +326,7 @@ def test_random_datagrams_never_crash_the_copter_core():
 
 
 # ---------------------------------------------------------------------------- the app, SITL
-def _app_world(tmp_path, base: int, duration_s: float):
+def _app_world(tmp_path, base: int, duration_s: float, end: str = "land", params=()):
     """An ArduCopter-like SITL world and a FlightApp config flying it with MAVSDK."""
     from test_flight_sitl import FENCE, hover_policy
 
@@ -339,6 +339,7 @@ def _app_world(tmp_path, base: int, duration_s: float):
             vehicles=(VehicleSpec("px4", (8.0, 0.0, 0.0), yaw_rad=math.pi),),
             autopilot="ardupilot",
             ekf_gps_delay_s=4.0,
+            ardupilot_params=params,
             dynamics="kinematic",
             mav_client_base_port=base,
             mav_local_base_port=base + 40,
@@ -365,6 +366,7 @@ def _app_world(tmp_path, base: int, duration_s: float):
             takeoff_timeout_s=30.0,
             land_timeout_s=30.0,
             arm_timeout_s=30.0,
+            end=end,
         ),
         follow_target=FeedConfig(bind=f"127.0.0.1:{base + 61}"),
     )
@@ -431,11 +433,15 @@ def test_app_flies_the_arducopter_like_vehicle_through_mavsdk(tmp_path):
 def test_app_arms_an_arducopter_left_in_land(tmp_path):
     """A vehicle still in LAND from an earlier flight, its EKF not ready yet. MAVSDK 4.1's
     arm() would switch to its Hold (BRAKE on a copter, which cannot arm) and, the switch
-    refused, abort the process (std::future_error); the app arms it through GUIDED."""
+    refused, abort the process (std::future_error); the app arms it through GUIDED, flies,
+    and returns (RTL to RTL_ALT, back home, land, disarm)."""
     from aircap.flight import exitcodes as X
     from aircap.flight.flightlog import read_events
 
-    world, cfg = _app_world(tmp_path, 33540, duration_s=2.0)
+    # ending with a return: MAVSDK's return_to_launch() is ArduCopter's RTL (mode 6)
+    world, cfg = _app_world(
+        tmp_path, 33540, duration_s=2.0, end="return", params=(("RTL_ALT", 700),)
+    )
     v = world.px4[0]
     assert v._set_copter_mode(CopterMode.LAND, 0.0) == ACCEPTED
     code = _fly_app(world, cfg)
@@ -446,7 +452,9 @@ def test_app_arms_an_arducopter_left_in_land(tmp_path):
     assert v.stats["set_mode.GUIDED"] >= 3  # refused, then accepted to arm, then the takeoff's
     assert v.stats["set_mode.BRAKE"] >= 1  # offboard stop = MAVSDK 4.1's Hold for a copter
     assert not any("Mode not armable" in t for _, t in v.events)
-    assert not v.armed and v.copter_mode is CopterMode.LAND
+    assert v.stats["set_mode.RTL"] >= 1
+    assert not v.armed and v.copter_mode is CopterMode.RTL and v.state.on_ground
+    assert math.hypot(*(np.array(v.state.position_enu_m[:2]) - v.home_enu[:2])) < 1.5
 
 
 # ---------------------------------------------------------------------------- selection
