@@ -68,8 +68,9 @@ def add_arguments(parser) -> None:
     c.add_argument("--observe", default="mocap", choices=["mocap", "detector"],
                    help="SITL: the person from FOLLOW_TARGET (mocap, default) or the cameras "
                         "(detector: SITL camera server + ArUco + cooperative tracker)")
-    c.add_argument("--speed", type=float, default=8.0,
-                   help="SITL: simulated seconds per wall second of each run (default 8)")
+    c.add_argument("--speed", type=float, default=None,
+                   help="SITL: simulated seconds per wall second of each run (default 8; 1 "
+                        "with --observe detector: the cameras render in real time)")
     c.add_argument("--dynamics", default="kinematic", choices=["kinematic", "jsbsim"],
                    help="SITL: vehicle physics (kinematic campaign world, or JSBSim)")
     c.add_argument("--port-base", type=int, default=30000,
@@ -177,7 +178,8 @@ def _sitl_campaign(methods, args) -> int:
     from aircap.evaluation.sitl_campaign import SitlSettings, run_sitl_campaign
 
     try:
-        st = SitlSettings(observe=args.observe, dynamics=args.dynamics, speed=args.speed,
+        speed = args.speed or (1.0 if args.observe == "detector" else 8.0)
+        st = SitlSettings(observe=args.observe, dynamics=args.dynamics, speed=speed,
                           port_base=args.port_base, camera_rate_hz=args.camera_rate)
         fast = None
         if not args.no_fast:

@@ -267,7 +267,9 @@ def _fly_and_score(job, run, seed, duration_s, st: SitlSettings, slot, out_dir: 
     # the held-out trajectory, long enough for take-off + tracking (same prefix as the
     # fast campaign's 120 s recording: same seed, same step)
     total_s = duration_s + 90.0
-    truth = record_trajectory(PersonConfig(), total_s, PERSON_DT_S, person_seed)
+    # static-person variants (2.1 / 2.2) keep their standing person, as the fast campaign does
+    static = bool(env_cfg is not None and env_cfg.person.static)
+    truth = record_trajectory(PersonConfig(static=static), total_s, PERSON_DT_S, person_seed)
     spawns = spawn_points(truth.position[0, :2], k, radius, rng)
     base = st.slot_ports(slot)
     host = "127.0.0.1"
@@ -275,7 +277,7 @@ def _fly_and_score(job, run, seed, duration_s, st: SitlSettings, slot, out_dir: 
     ports = dict(mav_client_base_port=base, mav_local_base_port=base + 20,
                  tello_cmd_port=base + 40, tello_state_port=base + 41,
                  mocap_addr=(host, base + 60), follow_target_addrs=((host, base + 61),),
-                 person_seed=person_seed, person_hz=1.0 / PERSON_DT_S,
+                 person_seed=person_seed, person_hz=1.0 / PERSON_DT_S, person_static=static,
                  seed=int(seed) * 1000 + run)
     if st.observe == "detector":
         ports["mocap_hz"] = 30.0  # the camera server renders from the mocap feed
@@ -341,6 +343,11 @@ def _fly_and_score(job, run, seed, duration_s, st: SitlSettings, slot, out_dir: 
         extra["runtime"] = dict(runtime.counters)
         if job.method == "mpc":
             extra["mpc_solve"] = runtime.policy.solve_time_summary()
+    cs = run_dir / "camera_server.out"
+    if cs.exists():  # detector runs: frames rendered, render time
+        tail = cs.read_text().strip().splitlines()[-1:]
+        extra["camera_server"] = tail[0] if tail else ""
+        extra["detector"] = [x for x in lines if "] detector:" in x]
     refused = next((s for s in lines if s.startswith("REFUSED")), "")
     logs = [Path(d.log) for d in drones]
     from aircap.flight.flightlog import read_log

@@ -182,3 +182,26 @@ def test_tiny_sitl_campaign_writes_every_output(tmp_path):
     data = json.loads((out / "summary.json").read_text())
     assert data["meta"]["sitl"]["observe"] == "mocap" and data["meta"]["wall_s"] > 0
     assert data["meta"]["fast"]["wall_s"] > 0 and data["meta"]["fast"]["results"]
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_sitl_campaign_on_local_ray_with_the_detector(tmp_path):
+    """The same runs as Ray tasks (``ray_address="local"``), flying on the cameras: the
+    SITL camera server renders each drone's view, the app's detector finds the person; the
+    figures are still scored against the true person, with the estimate's own error."""
+    pytest.importorskip("ray")
+    from aircap.evaluation.sitl_campaign import run_sitl_campaign
+
+    out = tmp_path / "det"
+    s = run_sitl_campaign(["orbit"], out, runs=1, duration_s=6.0, workers=1,
+                          ray_address="local",
+                          settings=SitlSettings(observe="detector", speed=2.0, port_base=46500))
+    assert s["meta"]["executor"].startswith("ray") and s["meta"]["sitl"]["observe"] == "detector"
+    (r,) = s["results"]
+    assert r["runs_ok"] == 1, r["failed_runs"]
+    assert (out / "report.md").is_file() and (out / "fig5_single.png").is_file()
+    assert "estimate err median m" in (out / "report.md").read_text()
+    assert math.isfinite(r["mpe_median_m"]) and r["visible_any"] > 0.3
+    # the estimate came from the cameras, not the truth: finite, and not exact
+    assert r["estimate_error_median_m"] is not None and 0.0 < r["estimate_error_median_m"] < 3.0
