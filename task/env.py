@@ -223,6 +223,7 @@ class BatchedMocapEnv:
         self._d_3 = np.zeros((n, k, k))
         self._r_bc = np.ascontiguousarray(cfg.camera.r_body_cam, dtype=np.float64)
         self._offset = np.array(cfg.camera.offset_flu_m, dtype=np.float64)
+        self._geom_prm = kern.geometry_term_params(cfg.rewards)
         self.last_metrics: dict[str, np.ndarray] = {}
         self.last_terms: dict[str, np.ndarray] = {}
         self._seed(int(seed))
@@ -436,17 +437,29 @@ class BatchedMocapEnv:
 
         terms: dict[str, np.ndarray] = {}
         total = np.zeros((n, k))
-        if "centering" in names:
-            terms["centering"] = rw.centering_reward(d_px, horiz, rc)
-        if k > 1:
-            off = ~np.eye(k, dtype=bool)
-            sep = d3[:, off].min(axis=1)
-            if "collision" in names:
+        do_c, do_col = "centering" in names, "collision" in names and k > 1
+        do_cc = "continuous_collision" in names and k > 1
+        if self.use_kernels and (do_c or do_col or do_cc):
+            # the same terms as the rewards functions below, in one pass
+            t_c, t_col, t_cc = np.empty((n, k)), np.empty((n, k)), np.empty((n, k))
+            kern.geometry_terms(d_px, horiz, dh, d3, self._geom_prm, do_c, do_col, do_cc,
+                                t_c, t_col, t_cc)
+            for on, name, t in ((do_c, "centering", t_c), (do_col, "collision", t_col),
+                                (do_cc, "continuous_collision", t_cc)):
+                if on:
+                    terms[name] = t
+        else:
+            if do_c:
+                terms["centering"] = rw.centering_reward(d_px, horiz, rc)
+            if do_col:
                 terms["collision"] = rw.pairwise_mean(lambda d: rw.collision_reward(d, rc), dh, k)
-            if "continuous_collision" in names:
+            if do_cc:
                 terms["continuous_collision"] = rw.pairwise_mean(
                     lambda d: rw.continuous_collision_reward(d, rc), d3, k
                 )
+        if k > 1:
+            off = ~np.eye(k, dtype=bool)
+            sep = d3[:, off].min(axis=1)
         else:
             sep = np.full(n, np.inf)
 

@@ -13,7 +13,9 @@ writing into preallocated arrays:
   collision terms;
 - :func:`observe`: the policy observation (``core.contracts.build_observation``), float32;
 - :func:`joint_errors_mean`: the MoCap errors d_J and d_W (``mocap.joint_error``) at once;
-- :func:`privileged`: the critic's privileged vector (``env.privileged_fields``).
+- :func:`privileged`: the critic's privileged vector (``env.privileged_fields``);
+- :func:`geometry_terms`: the centering, collision and continuous-collision reward terms
+  (``aircap.task.rewards``) in one pass, constants from :func:`geometry_term_params`.
 
 Each kernel has a differential test against the plain implementation it replaces
 (``tests/test_env_kernels.py``). No random draws happen here.
@@ -352,3 +354,80 @@ def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, epis
             out[a, col + 3] = cpy
             out[a, col + 4] = spy
             out[a, col + 5] = tf
+
+
+# Indices into geometry_term_params' vector.
+(_G_C1, _G_GATE, _G_GLO, _G_GHI, _G_GF, _G_CLO, _G_CHI, _G_CIN, _G_COUT, _G_LOW, _G_HIGH,
+ _G_MID, _G_FAR, _G_PGAIN, _G_PTHR, _G_PINF, _G_PCLAMP, _G_PZMIN) = range(18)
+
+
+def geometry_term_params(rc) -> np.ndarray:
+    """The constants of :func:`geometry_terms` from a ``RewardConfig``."""
+    gate = rc.center_gate_m
+    p = rc.concol_potential
+    return np.array([
+        rc.c_center, 0.0 if gate is None else 1.0, 0.0 if gate is None else gate[0],
+        0.0 if gate is None else gate[1], rc.center_gate_factor, rc.collision_band_m[0],
+        rc.collision_band_m[1], rc.collision_inside, rc.collision_outside, rc.concol_low_m,
+        rc.concol_high_m, rc.concol_mid, rc.concol_far, p.gain, p.d_thr_m, p.d_inf_m,
+        p.clamp, p.z_min,
+    ], dtype=np.float64)
+
+
+@njit(cache=True)
+def geometry_terms(d_px, horiz, d_h, d_3, prm, do_center, do_col, do_concol, center, col,
+                   concol):
+    """``rewards.centering_reward`` (d_px, horiz (N, K)), ``rewards.pairwise_mean`` of
+    ``collision_reward`` (d_h (N, K, K)) and of ``continuous_collision_reward`` (d_3) into
+    center / col / concol (N, K), those requested; the same formulas (tanh and tan may
+    differ from numpy's in the last bit; tested to 1e-12). One pass instead of ~20 numpy
+    temporaries over (N, K, K)."""
+    n_s, k_n = d_px.shape
+    half_pi = 0.5 * math.pi
+    span = prm[_G_PTHR] - prm[_G_PINF]
+    pfac = prm[_G_PGAIN] * half_pi / span
+    for n in range(n_s):
+        for k in range(k_n):
+            if do_center:
+                r = 1.0 - math.tanh(prm[_G_C1] * d_px[n, k])
+                if not np.isfinite(r):
+                    r = 0.0
+                if prm[_G_GATE] != 0.0:
+                    h = horiz[n, k]
+                    if not (h >= prm[_G_GLO] and h <= prm[_G_GHI]):
+                        r = prm[_G_GF] * r
+                center[n, k] = r
+            if k_n < 2:
+                if do_col:
+                    col[n, k] = 0.0
+                if do_concol:
+                    concol[n, k] = 0.0
+                continue
+            if do_col:
+                s = 0.0
+                for m in range(k_n):
+                    if m != k:
+                        d = d_h[n, k, m]
+                        s += (prm[_G_CIN] if d >= prm[_G_CLO] and d < prm[_G_CHI]
+                              else prm[_G_COUT])
+                col[n, k] = s / (k_n - 1)
+            if do_concol:
+                s = 0.0
+                for m in range(k_n):
+                    if m == k:
+                        continue
+                    d = d_3[n, k, m]
+                    if d <= prm[_G_LOW]:  # the potential field (rare)
+                        if d < prm[_G_PTHR]:
+                            z = max(half_pi * (d - prm[_G_PINF]) / span, prm[_G_PZMIN])
+                            z = min(z, half_pi)
+                            v = max(pfac * (1.0 / math.tan(z) + z - half_pi), 0.0)
+                        else:
+                            v = 0.0
+                        t = -min(v, prm[_G_PCLAMP])
+                    elif d <= prm[_G_HIGH]:
+                        t = prm[_G_MID]
+                    else:
+                        t = prm[_G_FAR]
+                    s += t
+                concol[n, k] = s / (k_n - 1)

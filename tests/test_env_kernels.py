@@ -157,6 +157,42 @@ def test_view_from_the_mocap_pass_matches_camera_model(cam):
                            view=(out["d_px"], out["fully"].astype(float), out["partly"]))
 
 
+@pytest.mark.parametrize("k", [1, 2, 3])
+@pytest.mark.parametrize("variant", ["2.3", "2.2", "tello-2"])
+def test_geometry_terms_match_rewards(k, variant):
+    """kern.geometry_terms equals the rewards functions: centering (with and without the
+    gate, NaN box), collision and continuous collision (near field included)."""
+    from aircap.task import rewards as rw
+    from aircap.task.variants import RewardConfig
+
+    rng = np.random.default_rng(k)
+    n = 400
+    d_px = rng.uniform(0, 900, (n, k))
+    d_px[::7, 0] = np.nan  # a joint behind the camera
+    horiz = rng.uniform(0, 20, (n, k))
+    pos = rng.uniform(-6, 6, (n, k, 3))
+    if k > 1:
+        pos[::5, 1] = pos[::5, 0] + rng.uniform(-0.8, 0.8, (len(pos[::5]), 3))  # near field
+        pos[::11, 1] = pos[::11, 0] + [30.0, 0.0, 0.0]  # far
+    diff = pos[:, :, None] - pos[:, None]
+    d3 = np.linalg.norm(diff, axis=-1)
+    dh = np.hypot(diff[..., 0], diff[..., 1])
+    base = make_config(variant).rewards
+    for rc in (base, RewardConfig(terms=base.terms, center_gate_m=None,
+                                  concol_potential=base.concol_potential)):
+        out = [np.full((n, k), np.nan) for _ in range(3)]
+        kern.geometry_terms(d_px, horiz, dh, d3, kern.geometry_term_params(rc), True, True,
+                            True, *out)
+        np.testing.assert_allclose(out[0], rw.centering_reward(d_px, horiz, rc), rtol=1e-12,
+                                   atol=1e-15)
+        col = rw.pairwise_mean(lambda d, rc=rc: rw.collision_reward(d, rc), dh, k)
+        cc = rw.pairwise_mean(lambda d, rc=rc: rw.continuous_collision_reward(d, rc), d3, k)
+        np.testing.assert_array_equal(out[1], col)
+        np.testing.assert_allclose(out[2], cc, rtol=1e-12, atol=1e-15)
+        if k > 1:
+            assert (cc < -0.3).any() and (cc == rc.concol_far).any()  # near field and far
+
+
 def test_joint_errors_match_mocap():
     rng = np.random.default_rng(3)
     truth = rng.normal(size=(20, 14, 3))
