@@ -184,6 +184,35 @@ def test_guided_body_velocity_moves_in_the_right_enu_direction():
     assert v.drops.get("not_guided", 0) == 0
 
 
+def test_guided_position_targets_in_local_offset_and_body_frames():
+    gcs = ScriptedGcs(make_copter(yaw=math.pi / 2))  # facing north
+    guided_airborne(gcs)
+    v = gcs.v
+    pos_only = 56 | 448 | 1024 | 2048  # ignore velocity, acceleration, yaw, yaw rate
+
+    def target(frame, x, y, z, wait=8.0):
+        gcs.tx.set_position_target_local_ned_send(
+            0, gcs.target, 1, frame, pos_only, x, y, z, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        gcs.run(wait)
+        return np.array(v.state.position_enu_m)
+
+    # BODY_OFFSET_NED: 3 m forward (north here), 2 m right (east), 1 m up, from where it is
+    p0 = np.array(v.state.position_enu_m)
+    p1 = target(M.MAV_FRAME_BODY_OFFSET_NED, 3.0, 2.0, -1.0)
+    assert np.allclose(p1 - p0, (2.0, 3.0, 1.0), atol=0.3)
+    # LOCAL_OFFSET_NED: 2 m north of where it is now
+    p2 = target(M.MAV_FRAME_LOCAL_OFFSET_NED, 2.0, 0.0, 0.0)
+    assert np.allclose(p2 - p1, (0.0, 2.0, 0.0), atol=0.3)
+    # LOCAL_NED: about the EKF origin (the spawn point), z above home
+    p3 = target(M.MAV_FRAME_LOCAL_NED, -1.0, 4.0, -5.0)
+    assert np.allclose(p3, (4.0, -1.0, 5.0), atol=0.3)
+    # position targets never time out (GUID_TIMEOUT is for velocity)
+    gcs.run(5.0)
+    assert np.allclose(v.state.position_enu_m, (4.0, -1.0, 5.0), atol=0.3)
+    assert v.stats.get("guided_timeouts", 0) == 0
+
+
 def test_setpoints_outside_guided_are_ignored_and_a_bad_frame_stops_guided():
     gcs = ScriptedGcs(make_copter())
     guided_airborne(gcs)
