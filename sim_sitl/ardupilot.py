@@ -15,8 +15,10 @@ What a client sees
   modes, armed flag). The vehicle boots in STABILIZE (ArduCopter's FLTMODE1 default).
 - Modes by MAV_CMD_DO_SET_MODE (param1 custom-mode flag, param2 the mode number), as MAVSDK
   sends them for ArduPilot (``SystemImpl::make_command_ardupilot_mode``: Offboard -> GUIDED,
-  Hold -> LOITER, ReturnToLaunch -> RTL, Land -> LAND, Mission -> AUTO); MAV_CMD_NAV_LAND /
-  NAV_RETURN_TO_LAUNCH switch to LAND / RTL. Refusals are MAV_RESULT_FAILED, as ArduPilot
+  ReturnToLaunch -> RTL, Mission -> AUTO; Hold -> LOITER in the MAVSDK sources read, but
+  MAVSDK 4.1 sends BRAKE (17) for Hold, seen on the wire by tests/test_sitl_ardupilot.py;
+  ``land()`` is MAV_CMD_NAV_LAND). MAV_CMD_NAV_LAND / NAV_RETURN_TO_LAUNCH switch to LAND /
+  RTL. Refusals are MAV_RESULT_FAILED, as ArduPilot
   answers a failed ``set_mode``, ``arm`` or takeoff.
 - Telemetry only on request: HEARTBEAT at 1 Hz is the only stream until the client asks with
   SET_MESSAGE_INTERVAL (MAVSDK's ``set_rate_*``) or the deprecated REQUEST_DATA_STREAM
@@ -38,8 +40,9 @@ What a client sees
   velocities and positions are rotated by yaw only (``rotate_body_frame_to_NE``), offset and
   body positions are relative to the current position, a yaw in a body frame is relative to
   the current heading; yaw_rate is rad/s clockwise in every frame. Any other frame, or a NaN,
-  makes GUIDED stop and hold (``mode_guided.init(true)``). Velocity, acceleration-free masks
-  only (position, velocity, or both). Velocities are capped at WPNAV_SPEED / _UP / _DN.
+  makes GUIDED stop and hold (``mode_guided.init(true)``). Masks without acceleration only:
+  position, velocity, or both (flown as the position target). LOCAL_NED z is above home.
+  Velocities are capped at WPNAV_SPEED / _UP / _DN.
 - GUIDED velocity timeout: no new velocity command for GUID_TIMEOUT (3 s,
   ``ArduCopter/Parameters.cpp``; ``GUIDED_POSVEL_TIMEOUT_MS``) and the velocity target becomes
   zero: the vehicle stops and stays in GUIDED. Position targets never time out.
