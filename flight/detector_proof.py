@@ -153,6 +153,7 @@ def fly(target: str, *, duration_s: float, speed: float, seed: int, out: Path,
         return {"target": target, "exit_code": code, "warnings": warnings,
                 "events": [s for s in lines if "REFUSED" in s or "failsafe" in s][:10]}
     tables = [read_log(d.log).to_pydict() for d in drones]
+    np.save(out / f"{target}-truth.npy", np.asarray(truth.history))  # t, x, y, z, vx, vy, yaw
     summary = {"target": target, "exit_code": code, "simulated_s": duration_s,
                "wall_s": round(wall, 1), "speed": speed, "policy": pol, "warnings": warnings,
                "missed_ticks": app.missed_ticks}

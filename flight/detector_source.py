@@ -79,10 +79,11 @@ class DetectorConfig:
     lost_after_s: float = 2.0
     max_coast_s: float = 6.0
     coast_sigma: float = 1.5
-    # The filter's white-acceleration density, (m/s^2)^2/Hz: 0.5 follows a walker's turns at
-    # goals within a few frames and lets the prediction's spread grow ~1.6 m in 2 s (2.0, the
-    # tracker's default, doubles that and makes any coasting beyond 2 s impossible).
-    accel_psd: float = 0.5
+    # The filter's white-acceleration density, (m/s^2)^2/Hz. 2.0 lets the gate take a walker
+    # who stops at a goal, turns and walks off at up to 3 m/s; 0.5 (a spread of 1.6 m instead
+    # of 2.9 m after 2 s without a measurement, so longer coasting) gated those out and lost
+    # the person at the first turn-around in the in-process flight.
+    accel_psd: float = 2.0
     # Pointing uncertainty of a frame's pose (attitude telemetry interpolated to the frame's
     # time), rad: widens each measurement so that the filter averages pose jitter instead of
     # following it. 0.02 with capture stamps; ~0.05 for arrival-stamped streams whose

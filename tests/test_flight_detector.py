@@ -287,11 +287,11 @@ def test_short_flight_on_the_detector_keeps_the_person(tmp_path):
 # ---------------------------------------------------------------- coasting through gaps
 def _fed_core(**kw):
     """A core that tracked a person walking east at 1 m/s for 2 s (measurements every 0.1 s,
-    5 cm noise), the drone 8 m east of and 6 m above the track's end."""
+    5 cm noise), the drone 20 m east of and 6 m above the track's end."""
     from aircap.detectors.types import PersonMeasurement
 
     c = _core(**kw)
-    c.add_pose(_state(2.0, pos=(10.0, 0.0, 7.0)))
+    c.add_pose(_state(2.0, pos=(22.0, 0.0, 7.0)))
     for k in range(21):
         t = 0.1 * k
         c.tracker.add_measurement(PersonMeasurement(
@@ -303,8 +303,8 @@ def _fed_core(**kw):
 def test_coasting_beyond_lost_after_while_the_prediction_fits_the_view():
     c = _fed_core()
     assert c.estimate(2.0 + 1.9) is not None  # inside lost_after_s: as before
-    e = c.estimate(2.0 + 2.4)  # beyond it: the 1.5-sigma spread still fits the view at ~10 m
-    assert e is not None and e.position_std_m * 1.5 < 10 * 0.37
+    e = c.estimate(2.0 + 2.4)  # beyond it: the 1.5-sigma spread still fits the view at ~20 m
+    assert e is not None and e.position_std_m * 1.5 < 20 * 0.37
     assert abs(e.position_enu_m[0] - 4.4) < 0.3  # constant velocity: walked on
     assert c.counters["coasted"] == 1
     lost_at = next(t for t in np.arange(2.5, 9.0, 0.1) if c.estimate(2.0 + t) is None)
@@ -314,7 +314,7 @@ def test_coasting_beyond_lost_after_while_the_prediction_fits_the_view():
 
 def test_no_coasting_when_the_spread_exceeds_the_view_or_with_a_short_cap():
     close = _fed_core()
-    close.add_pose(_state(2.1, pos=(4.5, 0.0, 2.0)))  # 2 m from the person: a small frame
+    close.add_pose(_state(2.1, pos=(8.0, 0.0, 5.0)))  # 6 m from the person: a small frame
     assert close.estimate(2.0 + 1.9) is not None and close.estimate(2.0 + 2.2) is None
     capped = _fed_core(max_coast_s=2.0)
     assert capped.estimate(2.0 + 2.2) is None
