@@ -780,6 +780,11 @@ def run_sitl_campaign(methods: list[str], out: str | Path, runs: int = 3,
         notes.append("Failed runs (not scored): " + "; ".join(
             f"{lab} run {f['run']} (exit {f['exit_code']}): {f['why']}" for lab, f in failed[:20]))
     sections = [_side_by_side(results, fast)] if fast else []
+    if fast:
+        from aircap.evaluation.campaign import check_claims
+
+        sections.append(_claims_side_by_side(
+            check_claims([r for r in results if not r.extra.get("failed")]), fast["claims"]))
     summary = write_outputs(results, out, meta, title="# aircap evaluation campaign: SITL",
                             notes=tuple(notes), extra_cols=extra_cols, sections=tuple(sections))
     return summary
@@ -813,6 +818,18 @@ def _details(st, wall, sim_flown, fast) -> list[str]:
         d.append(f"fast-model campaign over the same methods, runs and duration: "
                  f"{fast['meta']['wall_s']:.1f} s of wall time (its own report: fast/report.md)")
     return d
+
+
+def _claims_side_by_side(sitl_claims: list[dict], fast_claims: list[dict]) -> list[str]:
+    verdict = {True: "holds", False: "does NOT hold", None: "reported"}
+    fast_by = {c["claim"]: c for c in fast_claims}
+    rows = ["### The paper's claims, fast model vs SITL", "",
+            "| claim | fast model | SITL |", "|---|---|---|"]
+    for c in sitl_claims:
+        f = fast_by.get(c["claim"])
+        fv = f"{verdict[f['holds']]} ({f['numbers']})" if f else "n/a"
+        rows.append(f"| {c['claim']} | {fv} | {verdict[c['holds']]} ({c['numbers']}) |")
+    return rows
 
 
 def _side_by_side(results: list[JobResult], fast: dict) -> list[str]:

@@ -176,6 +176,7 @@ def test_tiny_sitl_campaign_writes_every_output(tmp_path):
     rep = (out / "report.md").read_text()
     assert "## 1 drone" in rep and "## 2 drones" in rep and "broken (FAILED)" in rep
     assert "Fast model vs SITL, side by side" in rep and "SITL campaign wall time" in rep
+    assert "claims, fast model vs SITL" in rep and "orbit 73 %" in rep
     t = pq.read_table(out / "steps.parquet")
     assert {"recorded", "t_s", "cpe_px_d1", "mpe_m"} <= set(t.column_names)
     assert t.num_rows == 3 * 100 and sum(t.column("recorded").to_pylist()) >= 100
