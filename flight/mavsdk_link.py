@@ -443,6 +443,7 @@ class MavsdkLink(VehicleLink):
         """
         t_end = self.clock.now() + self.ARDUPILOT_CLIMB_WAIT_S
         for _ in range(int(self.ARDUPILOT_CLIMB_WAIT_S / 0.1) + 1):
+            self._refresh()
             if abs(self._vel[2]) < 0.15 or self.clock.now() >= t_end:
                 return
             await self.clock.sleep_until(self.clock.now() + 0.1)
