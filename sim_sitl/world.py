@@ -587,7 +587,7 @@ class SitlWorld:
         if c.follow_target_hz:
             dests = [f"{a[0]}:{a[1]}" for a in c.follow_target_addrs]
             if c.follow_target_on_vehicle_links and self.px4:
-                dests.append("every px4 link")
+                dests.append(f"every {c.autopilot} link")
             lines.append(f"person: FOLLOW_TARGET sysid 250 {c.follow_target_hz:g} Hz -> "
                          + ", ".join(dests))
         o = c.origin

@@ -522,3 +522,82 @@ def test_world_scenario_and_command_select_the_arducopter_flavour(tmp_path):
     assert cfg.mav_client_base_port == 14550  # ArduPilot SITL's UDP output port
     cfg, _ = cmd_sitl.build_world_config(p.parse_args(["--vehicles", "1"]))
     assert cfg.autopilot == "px4" and cfg.mav_client_base_port == 14540
+
+
+def test_random_valid_messages_never_crash_the_copter_core():
+    """Structured fuzz: well-formed frames with random commands, frames, masks, values
+    (NaN, inf, huge) and parameters, in flight; every one is handled or dropped, none
+    raises, and the state stays finite."""
+    rng = np.random.default_rng(11)
+    gcs = ScriptedGcs(make_copter())
+    guided_airborne(gcs)
+    v = gcs.v
+    specials = [math.nan, math.inf, -math.inf, 1e30, -1e30, 0.0, 1.0, -1.0, 21196.0]
+    cmds = [176, 400, 22, 21, 20, 511, 512, 207, 192, 520, 410, 0, 65535]  # no termination
+
+    def val():
+        return float(rng.choice(specials)) if rng.random() < 0.3 else float(rng.normal(0, 50))
+
+    names = [p.name.encode() for p in v.PARAM_SPECS] + [b"NOPE", b"", b"SYSID_THISMAV"]
+    for k in range(2000):
+        r = k % 5
+        if r == 0:
+            gcs.tx.command_long_send(
+                gcs.target, 1, int(rng.choice(cmds)), 0, *[val() for _ in range(7)]
+            )
+        elif r == 1:
+            gcs.tx.set_position_target_local_ned_send(
+                0,
+                gcs.target,
+                1,
+                int(rng.integers(0, 22)),
+                int(rng.integers(0, 4096)),
+                *[val() for _ in range(11)],
+            )
+        elif r == 2:
+            gcs.tx.param_set_send(
+                gcs.target,
+                1,
+                names[int(rng.integers(len(names)))],
+                val(),
+                int(rng.integers(1, 11)),
+            )
+        elif r == 3:
+            gcs.tx.request_data_stream_send(
+                gcs.target,
+                1,
+                int(rng.integers(0, 256)),
+                int(rng.integers(0, 65536)),
+                int(rng.integers(0, 2)),
+            )
+        else:
+            gcs.tx.command_int_send(
+                gcs.target,
+                1,
+                int(rng.integers(0, 12)),
+                int(rng.choice(cmds)),
+                0,
+                0,
+                *[val() for _ in range(4)],
+                int(rng.integers(-(2**31), 2**31)),
+                int(rng.integers(-(2**31), 2**31)),
+                val(),
+            )
+        if k % 20 == 0:
+            gcs.run(0.05)
+    gcs.run(1.0)
+    assert v.drops.get("internal_error", 0) == 0, v.last_internal_error
+    st = v.state
+    assert np.all(np.isfinite(st.position_enu_m)) and np.all(np.isfinite(st.velocity_enu_m_s))
+    assert heartbeat(gcs).autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+    # every kind was seen by the core and the bad ones dropped and counted
+    for kind in (
+        "COMMAND_LONG",
+        "COMMAND_INT",
+        "SET_POSITION_TARGET_LOCAL_NED",
+        "PARAM_SET",
+        "REQUEST_DATA_STREAM",
+    ):
+        assert v.stats["rx." + kind] >= 350, kind
+    assert v.drops["bad_param"] + v.drops["unknown_param"] > 50
+    assert v.drops["not_guided"] + v.drops["unsupported_frame"] + v.drops["non_finite"] > 50
