@@ -85,8 +85,10 @@ class PersonTracker:
         self._seen.add(key)
         if len(self._seen) > 4096:
             self._seen = set(sorted(self._seen, key=lambda k: k[1])[-1024:])
-        accepted = self.kf.update(m)
-        if local and accepted and self.cfg.share_measurements:
+        self.kf.update(m)
+        # Every valid own measurement is shared, also one our filter gates out: our track
+        # may be the wrong one (coasted past a turn-around), each teammate gates for itself.
+        if local and self.cfg.share_measurements:
             self._outbox.append(m)
             del self._outbox[:-32]
 

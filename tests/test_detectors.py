@@ -200,6 +200,14 @@ def test_teammate_measurements_keep_a_blind_drone_tracking():
     assert b.estimate(8.0) is None
 
 
+def test_own_measurements_are_shared_even_when_our_gate_rejects_them():
+    t = PersonTracker(1, FIREFLY)
+    t.add_measurement(_meas(0.0, (0.0, 0.0, 0.93), std=0.05))
+    t.add_measurement(_meas(0.1, (6.0, 0.0, 0.93), std=0.05))  # far off our track: gated
+    assert t.kf.counters["gated"] == 1
+    assert [m.position_enu_m[0] for m in t.drain_outbox()] == [0.0, 6.0]
+
+
 def test_tracker_ignores_garbage_remote():
     t = PersonTracker(1, TELLO)
     t.add_remote("not a measurement")
