@@ -6,12 +6,13 @@ the whole flight stack instead of the task model:
 
 - the world is :class:`aircap.sim_sitl.world.SitlWorld` in its campaign configuration
   (:func:`~aircap.sim_sitl.world.campaign_config`: kinematic physics in 50 Hz sub-steps,
-  campaign telemetry) or with JSBSim (``dynamics="jsbsim"``), served on loopback by
-  :func:`aircap.sim_sitl.cmd_sitl.serve` at ``speed`` times real time: PX4-like autopilots
-  speaking real MAVLink;
+  campaign telemetry; ticked at 50 Hz) or with JSBSim (``dynamics="jsbsim"``), served on
+  loopback by :func:`aircap.sim_sitl.cmd_sitl.serve` at ``speed`` times real time in its own
+  thread (:class:`_WorldThread`): PX4-like autopilots speaking real MAVLink;
 - the drones of a run are flown by ONE :class:`aircap.flight.app.FlightApp` (the swarm
-  config path, a MAVSDK link per vehicle, the simulated clock): pre-flight, take-off,
-  tracking with the safety filter and the failsafes in charge, and the end;
+  config path, a MAVSDK link per vehicle, on the world's simulated time through
+  :class:`WorldClock`): pre-flight, take-off, tracking with the safety filter and the
+  failsafes in charge, and the end;
 - the person is the world's walker seeded with held-out seed r (``person_hz`` 10, the
   recording rate of :func:`aircap.task.person.heldout_trajectories`, so it walks the very
   trajectory the fast campaign replays); the drones see it through FOLLOW_TARGET
