@@ -432,6 +432,9 @@ class SafetyFilter:
         self._grid = _Grid(fence, self._segs, self._box_fence + c.fence_margin_m) \
             if fence is not None else None
         self._inside = _inside_test(fence) if fence is not None else None
+        g = self._grid
+        self._gridk = (g.x0, g.y0, g.inv, g.nx, g.ny, g.cells,
+                       g.outside if g.nx else g.empty) if g is not None else None
 
     # ------------------------------------------------------------------ helpers
     def _hold(self, t: float, why: str) -> tuple[VelocityCommand, list[Intervention]]:
@@ -569,6 +572,13 @@ class SafetyFilter:
         D0 = None
         for n in cands:
             nx, ny, nz, nxy = n
+            base = nx * dxp + ny * dyp
+            w = lag * (nx * vx + ny * vy + nz * vz - vp * nxy)
+            Dc = base - R_core * nxy + nz * dzc + w
+            if D0 is None:
+                D0 = Dc
+            elif Dc < 0.0 and Dc < D0:
+                continue  # this plane does not separate the stop point from the core
             # the most n.u the limits allow (the disk's maximiser if the fence lets it be)
             r = -math.inf
             if nxy > 1e-12:
@@ -588,15 +598,8 @@ class SafetyFilter:
                 else:
                     r = 0.0  # nxy = 0 and no fence half-plane
             r += nz * hi_z
-            base = nx * dxp + ny * dyp
-            w = lag * (nx * vx + ny * vy + nz * vz - vp * nxy)
             b2 = bxy2 if nz * nz < 1e-6 else (bz2 if nxy < 1e-3 else bmix2)
             bmax = vmax * nxy + vzmax * nz
-            Dc = base - R_core * nxy + nz * dzc + w
-            if D0 is None:
-                D0 = Dc
-            elif Dc < 0.0 and Dc < D0:
-                continue  # this plane does not separate the stop point from the core
             bc = -_cap(Dc, b2, T) + vp * nxy
             if bmax < bc:
                 bc = bmax
@@ -747,7 +750,14 @@ class SafetyFilter:
                 b = vzmax
             if b > vzb:
                 cons.append((0.0, 0.0, 1.0, b, ALTITUDE, "min altitude"))
-            inside, near_segs, near_circles = self._grid.cell(px, py)
+            # the grid's cell lookup (_Grid.cell) written out
+            gx0, gy0, ginv, gnx, gny, gcells, gout = self._gridk
+            fx = (px - gx0) * ginv
+            fy = (py - gy0) * ginv
+            if fx >= 0.0 and fy >= 0.0 and fx < gnx and fy < gny:
+                inside, near_segs, near_circles = gcells[int(fx) * gny + int(fy)]
+            else:
+                inside, near_segs, near_circles = gout
             if inside < 0:
                 inside = self._inside(px, py)
             if inside:
@@ -872,7 +882,9 @@ class SafetyFilter:
                                     reach_xy = r
                         elif nz < 0.0 and -b < hi_z:
                             hi_z = -b
-                    if reach_xy + ez * hi_z - be < _ESCAPE_SLACK_M_S:
+                    # (only where a fence or altitude limit is what takes the slack away)
+                    if (reach_xy + ez * hi_z - be < _ESCAPE_SLACK_M_S and
+                            (reach_xy < vmax * axy or (ez > 0.0 and hi_z < vzmax))):
                         env, core = self._escape_plane(
                             env, core, cons[n_sep:], px, py, pz, vx, vy, vz, pp, vp,
                             R0 + infl, top0 + infl, pmargin, R0 + sig, top0 + sig, vmax,
