@@ -433,6 +433,9 @@ class FlightApp:
                 fence_distance=self._fence_distance if self.fence is not None else None,
                 face_person_gain=self.cfg.flight.face_person_gain,
                 altitude_band_m=self.altitude_band)
+            hint = getattr(self.person_source, "search_hint", None)
+            if callable(hint):  # camera source: the hold-and-search turns to its prediction
+                dr.core.search_hint = lambda now, i=dr.cfg.id, h=hint: h(i, now)
 
     def _drain_runtime_events(self):
         drain = getattr(self.runtime, "drain_events", None)

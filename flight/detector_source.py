@@ -280,6 +280,18 @@ class DetectorCore:
         self.counters["detected"] += 1
         return self.tracker.counters["detections"] - before
 
+    def search_hint(self, now: float, hint_s: float = 10.0):
+        """Where the lost person most likely is: the track's prediction at the end of its
+        coasting (``max_coast_s`` after the last measurement), for ``hint_s`` after the last
+        measurement; None before any track or after that."""
+        with self._lock:
+            kf = self.tracker.kf
+            last = kf.last_update_s
+            if not kf.initialised or not math.isfinite(last) or now - last > hint_s:
+                return None
+            x, _ = kf.predict(min(now, last + self.cfg.max_coast_s))
+            return float(x[0]), float(x[1])
+
     def add_remote(self, m) -> None:
         with self._lock:
             self.tracker.add_remote(m)
@@ -351,6 +363,12 @@ class DetectorPersonSource:
         c = self.cores.get(drone_id)
         if c is not None:
             c.add_pose(s)
+
+    def search_hint(self, drone_id: int, now: float | None = None):
+        """(x, y) where this drone's track predicts the lost person, or None (the loop's
+        ``search_hint``: the hold-and-search turns to it)."""
+        c = self.cores.get(drone_id)
+        return c.search_hint(self.clock.now() if now is None else now) if c else None
 
     # ------------------------------------------------------------------ shell
     def _url_grabber(self, index: int, drone_id: int):

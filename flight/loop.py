@@ -99,6 +99,11 @@ class FlightLoop:
     # band's edges), before the safety filter.
     altitude_band_m: tuple[float, float] | None = None
     band_gain_1_s: float = 1.0
+    # Optional callable(now) -> (x, y) world ENU or None: where a camera person source
+    # predicts the lost person (its track's last prediction). The hold-and-search then turns
+    # the camera to that bearing (face_person_gain, bounded by the search rate) instead of
+    # turning on the spot; None (or no hint) keeps the plain on-the-spot search.
+    search_hint: Callable[[float], Any] | None = None
     counters: LoopCounters = field(default_factory=LoopCounters)
     _obs: np.ndarray = field(init=False, repr=False)
 
@@ -294,8 +299,14 @@ class FlightLoop:
             if fs == HOLD and getattr(self.failsafe, "searching", False):
                 rate = getattr(getattr(self.failsafe, "cfg", None), "search_yaw_rate_rad_s", 0.0)
                 if isinstance(rate, int | float) and math.isfinite(rate):
-                    hold = VelocityCommand(now, (0.0, 0.0, 0.0), float(rate))
-                    reasons.append("person lost: hold and search")
+                    w, why = float(rate), "person lost: hold and search"
+                    aim = self._search_bearing_error(now, own)
+                    if aim is not None:
+                        r = abs(float(rate))
+                        w = max(-r, min(r, self.face_person_gain * aim))
+                        why = "person lost: hold and turn to its predicted bearing"
+                    hold = VelocityCommand(now, (0.0, 0.0, 0.0), w)
+                    reasons.append(why)
             filtered = hold
             if self.safety is not None and own_ok:
                 try:
@@ -309,6 +320,21 @@ class FlightLoop:
         row = self._row(inp, obs, action, cmd, filtered, policy_ok, fs, reasons, interventions,
                         person_age, fence_d, own_ok, mates)
         return TickOutput(filtered, fs, reasons, interventions, row)
+
+    def _search_bearing_error(self, now: float, own) -> float | None:
+        """Yaw error (rad, CCW) from the drone's heading to the search hint, or None."""
+        if self.search_hint is None or own is None or not own.is_finite():
+            return None
+        try:
+            hint = self.search_hint(now)
+            if hint is None:
+                return None
+            dx, dy = float(hint[0]) - own.position_enu_m[0], float(hint[1]) - own.position_enu_m[1]
+        except Exception:  # noqa: BLE001 - a hint is advice: never a failed tick
+            return None
+        if not (math.isfinite(dx) and math.isfinite(dy)) or math.hypot(dx, dy) < 0.5:
+            return None
+        return (math.atan2(dy, dx) - own.yaw_rad + math.pi) % (2 * math.pi) - math.pi
 
     # ---------------------------------------------------------------- log row
     def _row(self, inp, obs, action, cmd, filtered, policy_ok, fs, reasons, interventions,

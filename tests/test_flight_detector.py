@@ -320,3 +320,46 @@ def test_no_coasting_when_the_spread_exceeds_the_view_or_with_a_short_cap():
     assert capped.estimate(2.0 + 2.2) is None
     with pytest.raises(ValueError, match="max_coast_s"):
         DetectorConfig(camera="x", max_coast_s=1.0)
+
+
+# ---------------------------------------------------------------- search toward the track
+class _StillPolicy:
+    def act(self, now, obs):
+        return np.zeros((1, 4)), np.array([True])
+
+
+@pytest.mark.parametrize("hint,sign", [((0.0, 8.0), 1), ((0.0, -8.0), -1), (None, 0)])
+def test_hold_and_search_turns_to_the_predicted_bearing(hint, sign):
+    from aircap.core.contracts import ActionSpec, ObservationSpec
+    from aircap.core.messages import PersonEstimate
+    from aircap.flight import loop as L
+    from aircap.safety import FailsafeInputs, FailsafeMachine
+
+    fsm = FailsafeMachine()
+    core = L.FlightLoop(1, ObservationSpec(1), ActionSpec(), _StillPolicy(), None, fsm,
+                        FailsafeInputs, search_hint=lambda now: hint)
+    own = DroneState(0.0, 1, (0.0, 0.0, 6.0), yaw_rad=0.0)
+    core.tick(L.TickInputs(0.0, own, 0.05, (), PersonEstimate(0.0, (8.0, 0.0, 1.0)), 0.9))
+    now, out = 0.0, None
+    for _ in range(30):  # 3 s without the person
+        now += 0.1
+        out = core.tick(L.TickInputs(now, DroneState(now, 1, (0.0, 0.0, 6.0), yaw_rad=0.0),
+                                     0.05, (), None, 0.9))
+    assert out.failsafe == L.HOLD and fsm.searching
+    w = out.command.yaw_rate_rad_s
+    rate = fsm.cfg.search_yaw_rate_rad_s
+    if sign == 0:  # no hint: the plain on-the-spot search
+        assert w == pytest.approx(rate) and "hold and search" in out.row["reasons"]
+    else:  # 90 deg off: turn that way, no faster than the search rate
+        assert w == pytest.approx(sign * rate) and "predicted bearing" in out.row["reasons"]
+    assert out.command.velocity_heading_m_s == (0.0, 0.0, 0.0)
+
+
+def test_search_hint_is_the_prediction_at_the_end_of_coasting():
+    c = _fed_core()
+    assert c.search_hint(2.5) == pytest.approx((2.5, 0.0), abs=0.1)  # walking on at 1 m/s
+    # it stops moving at max_coast_s after the last measurement, and ends after 10 s
+    assert c.search_hint(9.0) == pytest.approx((2.0 + 6.0, 0.0), abs=0.3)
+    assert c.search_hint(9.0) == c.search_hint(11.0)
+    assert c.search_hint(12.5) is None
+    assert _core().search_hint(1.0) is None  # no track yet
