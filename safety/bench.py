@@ -16,12 +16,27 @@ the truth plus Gaussian noise of a per-episode sigma (declared in the estimate),
 old. Episodes are short (``--steps``, default 200 ticks = 20 s) and flown ``--batch`` at a
 time, so 10,000 episodes take minutes, not hours.
 
-Timings: ``filter_us_*`` is the wall time of each call in the loop, ``filter_cpu_us_*``
-its thread CPU time (what preemption by other processes does not inflate), and
-``filter_replay_us_*`` a sample of the recorded calls replayed back to back, best of 3
-(the filter's own cost). The collector is off inside timed batches (the harness, not the
-filter, makes the garbage). ``--unfiltered`` flies the same adversaries without the
-filter, to show the checks do catch violations.
+Timings, per drone per tick, in microseconds:
+
+- ``filter_us_p50`` / ``filter_us_p99`` / ``filter_us_max`` (the headline, and the figure
+  the issue's target ``p99 <= 50 us`` is judged on): the thread CPU time
+  (``time.thread_time_ns``) of each call in the closed loop. Time the thread spends
+  preempted by other processes is not in it, so on a shared machine it is the filter's
+  cost in place (cold caches included: the harness and the neighbours run between two
+  calls). It does include the clock reads themselves: ``timer_cpu_us_*`` is the cost of an
+  empty read pair taken the same way (a system call; on a loaded machine its tail is tens
+  of microseconds), and under heavy load (see ``load_avg_1min``) the CPU time of the same
+  code also grows (shared caches and cores), so quote it with the load.
+- ``filter_wall_us_*``: the wall time of the same calls (includes preemption: what a loop
+  on this machine waited, now).
+- ``filter_replay_us_*``: a sample of the recorded calls replayed back to back, best of 3
+  wall times (warm caches, no preemption): the floor of the filter's own cost.
+
+The collector is off inside timed batches (the harness, not the filter, makes the
+garbage). ``--unfiltered`` flies the same adversaries without the filter, to show the
+checks do catch violations. ``bad_episodes`` lists the global index of every episode with
+a violation (none is ever left out of the counts); ``--only-batch B`` flies just batch B of
+the same run (episode i is in batch i // --batch) to look at one.
 """
 
 from __future__ import annotations
@@ -210,6 +225,7 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
     perf = time.perf_counter_ns
     cpu = time.thread_time_ns  # CPU time of this thread: excludes preemption by other load
     cpu_times = np.zeros_like(times) if times is not None else None
+    timer_times: list[int] = []
     for k in range(steps):
         now = k * T
         hist.append((pos.copy(), vel.copy(), yaw.copy()))
@@ -259,11 +275,17 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
                     t0 = perf()
                     out, ivs = ep.filt.filter(now, own, cmd, mates, person)
                     t1 = perf()
+                    c1 = cpu()
                     if record is not None and ncall % 37 == 0:
                         record.append((ep.filt, now, own, cmd, mates, person))
                     if times is not None:
                         times[ncall] = t1 - t0
-                        cpu_times[ncall] = cpu() - c0
+                        cpu_times[ncall] = c1 - c0
+                        if ncall % 37 == 0:  # the clocks' own cost, read the same way
+                            c0 = cpu()
+                            perf()
+                            perf()
+                            timer_times.append(cpu() - c0)
                     ncall += 1
                     for iv in ivs:
                         kinds[iv.kind] = kinds.get(iv.kind, 0) + 1
@@ -317,6 +339,7 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
     if times is not None:
         res["_times_ns"] = times[:ncall]
         res["_cpu_times_ns"] = cpu_times[:ncall]
+        res["_timer_ns"] = np.array(timer_times, dtype=np.int64)
     return res
 
 
@@ -328,6 +351,7 @@ def run(args) -> int:
     recorded: list = []
     times: list = []
     cpu_times: list = []
+    timer_times: list = []
     done = 0
     b = 0
     bad: list[int] = []
@@ -352,6 +376,9 @@ def run(args) -> int:
         bad.extend(int(done + i) for i in r.pop("_bad_episodes"))
         t = r.pop("_times_ns", None)
         ct = r.pop("_cpu_times_ns", None)
+        tt = r.pop("_timer_ns", None)
+        if tt is not None:
+            timer_times.append(tt)
         if t is not None and len(t):
             times.append(t)
             cpu_times.append(ct)
@@ -373,14 +400,21 @@ def run(args) -> int:
     # one with --only-batch to look at it.
     total["bad_episodes"] = bad
     if times:
-        t = np.concatenate(times) / 1000.0
-        total["filter_us_p50"] = float(np.percentile(t, 50))
-        total["filter_us_p99"] = float(np.percentile(t, 99))
-        total["filter_us_max"] = float(t.max())
+        # The headline (and the target's figure): thread CPU time of each call in the loop,
+        # which preemption by other processes does not inflate (see the module docstring).
         ct = np.concatenate(cpu_times) / 1000.0
-        # thread CPU time (includes the two clock reads): the cost without preemption
-        total["filter_cpu_us_p50"] = float(np.percentile(ct, 50))
-        total["filter_cpu_us_p99"] = float(np.percentile(ct, 99))
+        total["filter_us_p50"] = float(np.percentile(ct, 50))
+        total["filter_us_p99"] = float(np.percentile(ct, 99))
+        total["filter_us_max"] = float(ct.max())
+        # wall time of the same calls: what a loop on this machine, now, waited
+        t = np.concatenate(times) / 1000.0
+        total["filter_wall_us_p50"] = float(np.percentile(t, 50))
+        total["filter_wall_us_p99"] = float(np.percentile(t, 99))
+        total["filter_wall_us_max"] = float(t.max())
+        tt = np.concatenate(timer_times) / 1000.0
+        if len(tt):
+            total["timer_cpu_us_p50"] = float(np.percentile(tt, 50))
+            total["timer_cpu_us_p99"] = float(np.percentile(tt, 99))
     if recorded:
         # Replay a sample of the recorded calls back to back (same inputs, warm caches,
         # best of 3): the filter's own cost, without the neighbours on a shared machine.
