@@ -209,17 +209,28 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
                 if behind:
                     d_px[n, k] = np.nan
                 else:
-                    d_px[n, k] = math.hypot(0.5 * (u0 + u1) - 0.5 * w, 0.5 * (v0 + v1) - 0.5 * h)
+                    ex = 0.5 * (u0 + u1) - 0.5 * w
+                    ey = 0.5 * (v0 + v1) - 0.5 * h
+                    d_px[n, k] = math.sqrt(ex * ex + ey * ey)
                 fully[n, k] = n_in == n_j
                 partly[n, k] = n_in > 0
-            horiz[n, k] = math.hypot(person_pos[n, 0] - pos[n, k, 0],
-                                     person_pos[n, 1] - pos[n, k, 1])
-            for m in range(k_n):
+            # sqrt(x^2 + y^2) rather than libm's hypot (~3x slower; guards against an
+            # overflow that metres cannot reach; equal to rounding, tested)
+            ex = person_pos[n, 0] - pos[n, k, 0]
+            ey = person_pos[n, 1] - pos[n, k, 1]
+            horiz[n, k] = math.sqrt(ex * ex + ey * ey)
+            d_h[n, k, k] = 0.0
+            d_3[n, k, k] = 0.0
+            for m in range(k):  # symmetric: the lower triangle, mirrored
                 ex = pos[n, k, 0] - pos[n, m, 0]
                 ey = pos[n, k, 1] - pos[n, m, 1]
                 ez = pos[n, k, 2] - pos[n, m, 2]
-                d_h[n, k, m] = math.hypot(ex, ey)
-                d_3[n, k, m] = math.sqrt(ex * ex + ey * ey + ez * ez)
+                dh = math.sqrt(ex * ex + ey * ey)
+                d3 = math.sqrt(ex * ex + ey * ey + ez * ez)
+                d_h[n, k, m] = dh
+                d_h[n, m, k] = dh
+                d_3[n, k, m] = d3
+                d_3[n, m, k] = d3
         person_dist[n] = math.sqrt(pd)
 
 
@@ -233,7 +244,15 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out)
     n_s, k_n, _ = pos.shape
     order = np.empty(max(k_n - 1, 1), dtype=np.int64)
     dist = np.empty(max(k_n - 1, 1))
+    # cos / sin of the person's yaw relative to each drone's, once per drone (each is also
+    # a teammate's entry of the others: the same numbers)
+    crel = np.empty(k_n)
+    srel = np.empty(k_n)
     for n in range(n_s):
+        for k in range(k_n):
+            rel = person_yaw[n] - yaw[n, k]
+            crel[k] = math.cos(rel)
+            srel[k] = math.sin(rel)
         for k in range(k_n):
             a = n * k_n + k
             c = math.cos(yaw[n, k])
@@ -251,9 +270,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out)
                 out[a, 4] = -s * vx + c * vy
                 out[a, 5] = person_vel[n, 2]
                 col = 6
-            rel = person_yaw[n] - yaw[n, k]
-            out[a, col] = math.cos(rel)
-            out[a, col + 1] = math.sin(rel)
+            out[a, col] = crel[k]
+            out[a, col + 1] = srel[k]
             col += 2
             # Teammates in index order, then a stable insertion sort by horizontal distance.
             m = 0
@@ -277,9 +295,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out)
                 out[a, col] = c * dx + s * dy
                 out[a, col + 1] = -s * dx + c * dy
                 out[a, col + 2] = pos[n, j, 2] - pos[n, k, 2]
-                r = person_yaw[n] - yaw[n, j]
-                out[a, col + 3] = math.cos(r)
-                out[a, col + 4] = math.sin(r)
+                out[a, col + 3] = crel[j]
+                out[a, col + 4] = srel[j]
                 col += 5
 
 

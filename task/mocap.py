@@ -503,7 +503,7 @@ except ImportError:  # pragma: no cover - numba is a core dependency; keep numpy
 
 # Indices into the packed parameter vector of the kernels.
 (_FX, _FY, _CX, _CY, _W, _H, _NEAR, _MINH, _MINJ, _PAD, _PXF, _PXS, _PXT, _PXB, _PXO,
- _HLO, _HHI, _HEL, _SVD, _SVA, _SVS, _SVT, _SVO, _SVB) = range(24)
+ _HLO, _HHI, _HEL, _SVD, _SVA, _SVS, _SVT, _SVO, _SVB, _HEL_ON, _HEL_C, _HEL_S) = range(27)
 
 
 def _params(cfg: MocapModelConfig, camera: CameraConfig) -> np.ndarray:
@@ -514,6 +514,11 @@ def _params(cfg: MocapModelConfig, camera: CameraConfig) -> np.ndarray:
         cfg.px_back_gain, cfg.px_occl_gain, cfg.hide_cos_lo, cfg.hide_cos_hi,
         cfg.hide_max_elev_rad, cfg.sv_depth_rel, cfg.sv_art_m, cfg.sv_side_gain,
         cfg.sv_trunc_gain, cfg.sv_occl_gain, cfg.sv_back_gain,
+        # the elevation test atan2(dz, dh) >= hide_max_elev_rad (dh >= 0, so atan2 is in
+        # [-pi/2, pi/2]) as dz cos(e) >= dh sin(e) without the arctangent; never true
+        # above pi/2
+        1.0 if cfg.hide_max_elev_rad <= math.pi / 2 else 0.0, math.cos(cfg.hide_max_elev_rad),
+        math.sin(cfg.hide_max_elev_rad),
     ], dtype=np.float64)
 
 
@@ -585,7 +590,9 @@ def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide
     if behind:
         d_px = np.nan
     else:
-        d_px = math.hypot(0.5 * (u0 + u1) - 0.5 * wpx, 0.5 * (v0 + v1) - 0.5 * hpx)
+        ex = 0.5 * (u0 + u1) - 0.5 * wpx  # (sqrt rather than libm's slower hypot)
+        ey = 0.5 * (v0 + v1) - 0.5 * hpx
+        d_px = math.sqrt(ex * ex + ey * ey)
     if front:  # (then the box holds every joint)
         height = fy * body_m / z_root
         pad = P[_PAD] * max(v1 - v0, u1 - u0)
@@ -613,7 +620,7 @@ def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide
     else:
         cos_v = cyaw
         sin_v = -syaw
-    steep = np.arctan2(dz, dh) >= P[_HEL]
+    steep = P[_HEL_ON] != 0.0 and dz * P[_HEL_C] >= dh * P[_HEL_S]
     hlo = P[_HLO]
     inv_span = 1.0 / (P[_HHI] - hlo)
     for j in range(nj):
