@@ -24,7 +24,9 @@ What a client sees
   SET_MESSAGE_INTERVAL (MAVSDK's ``set_rate_*``) or the deprecated REQUEST_DATA_STREAM
   (groups as ArduCopter's ``GCS_Mavlink.cpp`` STREAM_* lists, restricted to the messages this
   core emits). Health bits in SYS_STATUS include MAV_SYS_STATUS_PREARM_CHECK (healthy once
-  the pre-arm checks pass), which MAVSDK reads as ``is_armable``.
+  the pre-arm checks pass), which MAVSDK reads as ``is_armable``; EKF_STATUS_REPORT
+  (ardupilotmega dialect), which MAVSDK 4.1's ``set_rate_health`` also asks for, reports
+  absolute position only once the EKF uses GPS.
 - Arming (MAV_CMD_COMPONENT_ARM_DISARM) is refused until the EKF uses GPS,
   ``ekf_gps_delay_s`` after boot (35 s by default: what ArduCopter 4.7 SITL took against
   MAVSDK 4.1, see shared/reference/flight-protocols.md; short in tests), and in modes that do
@@ -77,6 +79,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as apm
 
 from aircap.core import frames
 
@@ -188,8 +191,15 @@ DATA_STREAMS: dict[int, tuple[str, ...]] = {
     M.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
     M.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     M.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
-    M.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME", "BATTERY_STATUS"),
+    M.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME", "BATTERY_STATUS", "EKF_STATUS_REPORT"),
 }
+# EKF_STATUS_REPORT (ardupilotmega dialect, id 193): MAVSDK 4.1's set_rate_health asks for it
+# next to SYS_STATUS (seen on the wire). EKF_STATUS_FLAGS: attitude 1, velocity horiz 2 /
+# vert 4, position horiz rel 8 / abs 16, vert abs 32, const pos mode 128, predicted horiz
+# rel 256 / abs 512.
+_EKF_USES_GPS_FLAGS = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
+_EKF_NO_GPS_FLAGS = 1 | 4 | 32 | 128
+_EKF_PACKER = px4._FastPacker(apm.MAVLink_ekf_status_report_message)
 _LAND_DETECT_S = 1.0  # ArduCopter LAND_DETECTOR_TRIGGER_SEC
 _EKF_FS_S = 1.0  # bad position this long before the EKF failsafe
 _YAW_RATE_CAP_RAD_S = math.radians(360.0)  # with ATC_RATE_Y_MAX = 0 (no limit)
@@ -244,6 +254,8 @@ class ArduCopterVehicle(Px4Vehicle):
     PARAM_SPECS = COPTER_PARAMS
     DEFAULT_RATES = (("HEARTBEAT", 1.0),)  # everything else only when asked for
     _PARAM_INDEX = {p.name: k for k, p in enumerate(COPTER_PARAMS)}
+    _STREAM_BY_ID = {**px4._ID_TO_STREAM, apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT: "EKF_STATUS_REPORT"}
+    _TX_KEYS = {**px4._TX_KEY, "EKF_STATUS_REPORT": "tx.EKF_STATUS_REPORT"}
 
     def __init__(self, instance, model, config: ArduCopterConfig | None = None, origin=None):
         config = config or ArduCopterConfig()
@@ -618,6 +630,22 @@ class ArduCopterVehicle(Px4Vehicle):
             caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5740, 0xA90000 + self.system_id
         )
 
+    def _tx_ekf_status_report(self, now, d):
+        good = self.ekf_uses_gps
+        args = (
+            _EKF_USES_GPS_FLAGS if good else _EKF_NO_GPS_FLAGS,
+            0.02,
+            0.02 if good else 1.0,
+            0.02,
+            0.02,
+            0.0,
+            0.0,
+        )  # flags, variances (velocity, pos h/v, compass, terrain)
+        if self.config.signing is None:
+            self._out.frames.append(_EKF_PACKER.pack(self.mav, args))
+        else:  # pymavlink signs (its MAVLink object packs any dialect's message)
+            self.mav.send(apm.MAVLink_ekf_status_report_message(*args))
+
     def _tx_heartbeat(self, now, d):
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
         if self.terminated:
@@ -649,3 +677,4 @@ ArduCopterVehicle._HANDLERS[M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM] = (
 ArduCopterVehicle._EMITTERS = {
     k: getattr(ArduCopterVehicle, f.__name__) for k, f in px4._EMITTERS.items()
 }
+ArduCopterVehicle._EMITTERS["EKF_STATUS_REPORT"] = ArduCopterVehicle._tx_ekf_status_report

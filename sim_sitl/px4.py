@@ -526,6 +526,8 @@ class Px4Vehicle:
     _PARAM_INDEX: dict = {p.name: k for k, p in enumerate(PX4_PARAMS)}
     _HANDLERS: dict  # message id -> handler, set after the class (module bottom)
     _EMITTERS: dict  # stream name -> emitter
+    _STREAM_BY_ID: dict = _ID_TO_STREAM  # message id -> stream name (SET_MESSAGE_INTERVAL)
+    _TX_KEYS: dict = _TX_KEY  # stream name -> its stats key
 
     def __init__(self, instance: int, model: VehicleModel, config: Px4Config | None = None,
                  origin: GeoOrigin | None = None):
@@ -887,7 +889,7 @@ class Px4Vehicle:
             if not 0 <= msg_id <= 0xFFFF:
                 self.drops["bad_command_param"] += 1
                 return R.MAV_RESULT_DENIED
-            name = _ID_TO_STREAM.get(msg_id)
+            name = self._STREAM_BY_ID.get(msg_id)
             hz = self._rates.get(name, 0.0) if name else 0.0
             self.mav.message_interval_send(msg_id, int(1e6 / hz) if hz > 0 else -1)
             return R.MAV_RESULT_ACCEPTED
@@ -1324,7 +1326,7 @@ class Px4Vehicle:
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             self._send_autopilot_version()
             return M.MAV_RESULT_ACCEPTED
-        name = _ID_TO_STREAM.get(msg_id)
+        name = self._STREAM_BY_ID.get(msg_id)
         if name is None:
             self.drops["unsupported_message_request"] += 1
             return M.MAV_RESULT_UNSUPPORTED
@@ -1332,7 +1334,7 @@ class Px4Vehicle:
         return M.MAV_RESULT_ACCEPTED
 
     def _set_interval(self, msg_id: int, interval_us: float, now) -> int:
-        name = _ID_TO_STREAM.get(msg_id)
+        name = self._STREAM_BY_ID.get(msg_id)
         if name is None or name == "AUTOPILOT_VERSION" or not math.isfinite(interval_us):
             self.drops["unsupported_message_interval"] += 1
             return M.MAV_RESULT_DENIED
@@ -1594,6 +1596,7 @@ class Px4Vehicle:
                                    for n, hz in self._rates.items() if hz > 0]
         d = None
         stats = self.stats
+        tx_keys = self._TX_KEYS
         nxt = math.inf
         for e in sched:
             due = e[2]
@@ -1609,7 +1612,7 @@ class Px4Vehicle:
                     d = {}
             try:
                 e[3](self, now, d)
-                stats[_TX_KEY[e[0]]] += 1
+                stats[tx_keys[e[0]]] += 1
             except (KeyError, ValueError, OverflowError, TypeError, struct.error):
                 # one bad stream never silences the others (HEARTBEAT needs no state)
                 self.drops["bad_state_telemetry"] += 1

@@ -52,6 +52,17 @@ def guided_airborne(gcs, alt=5.0):
     gcs.run(1.0)
 
 
+def ekf_reports(gcs) -> list:
+    """EKF_STATUS_REPORT (ardupilotmega dialect) in what the vehicle sent."""
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    rx = apm.MAVLink(None)
+    out = []
+    for d in gcs.raw:
+        out += [m for m in rx.parse_buffer(d) or [] if m.get_type() == "EKF_STATUS_REPORT"]
+    return out
+
+
 def param_set(gcs, name: str, value: float, ptype=M.MAV_PARAM_TYPE_INT8):
     gcs.tx.param_set_send(gcs.target, 1, name.encode(), float(value), ptype)
     gcs.run(0.05)
@@ -124,14 +135,19 @@ def test_arming_refused_until_the_ekf_uses_gps_then_accepted():
         gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_SYS_STATUS, 200_000)
         == ACCEPTED
     )
+    # MAVSDK's set_rate_health asks for SYS_STATUS and ArduPilot's EKF_STATUS_REPORT (193)
+    assert gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 193, 200_000) == ACCEPTED
     gcs.run(0.5)
     prearm = M.MAV_SYS_STATUS_PREARM_CHECK
     assert not gcs.last("SYS_STATUS").onboard_control_sensors_health & prearm
+    ekf = ekf_reports(gcs)
+    assert ekf and not ekf[-1].flags & 16 and ekf[-1].flags & 128  # no absolute position
     assert gcs.arm() == FAILED  # ArduPilot answers a refused arm with FAILED
     assert "PreArm: Need Position Estimate" in texts(gcs)
     assert not gcs.v.armed
     gcs.run(EKF_S)
     assert gcs.last("SYS_STATUS").onboard_control_sensors_health & prearm  # MAVSDK is_armable
+    assert ekf_reports(gcs)[-1].flags == 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512  # uses GPS
     assert gcs.set_mode(CopterMode.LAND) == ACCEPTED
     assert gcs.arm() == FAILED and "Arm: Mode not armable" in texts(gcs)
     assert gcs.set_mode(CopterMode.GUIDED) == ACCEPTED
