@@ -31,7 +31,8 @@ implementation shared with the flight runtime). The critic's privileged vector i
 apart (:meth:`BatchedMocapEnv.privileged`), layout in :func:`privileged_fields`.
 
 Randomness: one ``numpy.random.SeedSequence(seed)`` spawns the person's, the resets' and
-the MoCap noise's Generators; same seed and actions, same rollout, bit for bit.
+the MoCap noise's Generators (the last on SFC64, which the MoCap kernels draw from
+inline: see ``aircap.task.mocap``); same seed and actions, same rollout, bit for bit.
 """
 
 from __future__ import annotations
