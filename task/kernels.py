@@ -80,6 +80,55 @@ def commands(act, yaw, pos, person_pos, k, face_person, face_gain, high, cmd, ya
     return bad
 
 
+@njit(cache=True, inline="always")
+def _substep(px, py, pz, vx, vy, vz, y, yr, cx, cy, cz, cyr, dt, inv_vel_tau, amax_xy,
+             amax_xy2, amax_z, inv_yaw_tau, amax_yaw):
+    """One substep of ``dynamics.substep`` for one drone (see integrate)."""
+    ax = (cx - vx) * inv_vel_tau
+    ay = (cy - vy) * inv_vel_tau
+    az = (cz - vz) * inv_vel_tau
+    ah2 = ax * ax + ay * ay
+    if ah2 > amax_xy2:
+        sc = amax_xy / math.sqrt(ah2)
+        ax *= sc
+        ay *= sc
+    az = min(max(az, -amax_z), amax_z)
+    vx += ax * dt
+    vy += ay * dt
+    vz += az * dt
+    px += vx * dt
+    py += vy * dt
+    pz += vz * dt
+    ya = min(max((cyr - yr) * inv_yaw_tau, -amax_yaw), amax_yaw)
+    yr += ya * dt
+    y += yr * dt
+    # Wrap to [-pi, pi): the reference's (y + pi) % 2 pi - pi, without the division in the
+    # common case (equal to rounding; tested).
+    if y >= math.pi or y < -math.pi:
+        y = (y + math.pi) % _TWO_PI - math.pi
+    return px, py, pz, vx, vy, vz, y, yr
+
+
+@njit(cache=True, inline="always")
+def _store_boxed(pos, vel, yaw, yaw_rate, a, st, box_lo, box_hi):
+    """Write drone a's state st, position clamped to the box, velocity into a wall zeroed."""
+    for i in range(3):
+        x = st[i]
+        v = st[3 + i]
+        if x < box_lo[i]:
+            x = box_lo[i]
+            if v < 0.0:
+                v = 0.0
+        elif x > box_hi[i]:
+            x = box_hi[i]
+            if v > 0.0:
+                v = 0.0
+        pos[a, i] = x
+        vel[a, i] = v
+    yaw[a] = st[6]
+    yaw_rate[a] = st[7]
+
+
 @njit(cache=True)
 def integrate(pos, vel, yaw, yaw_rate, cmd, yaw_cmd, step_dt, substeps, vel_tau, amax_xy,
               amax_z, yaw_tau, amax_yaw, box_lo, box_hi):
@@ -88,54 +137,29 @@ def integrate(pos, vel, yaw, yaw_rate, cmd, yaw_cmd, step_dt, substeps, vel_tau,
     # The substeps of one drone form a chain of dependent operations, so their latency is
     # the cost: divisions by the time constants are multiplications by their inverses,
     # and the acceleration limit takes a square root only when it acts (both equal to
-    # the reference to rounding; tested to 1e-12).
-    inv_vel_tau = 1.0 / vel_tau
-    inv_yaw_tau = 1.0 / yaw_tau
-    amax_xy2 = amax_xy * amax_xy
-    for a in range(pos.shape[0]):
-        px, py, pz = pos[a, 0], pos[a, 1], pos[a, 2]
-        vx, vy, vz = vel[a, 0], vel[a, 1], vel[a, 2]
-        y, yr = yaw[a], yaw_rate[a]
-        cx, cy, cz, cyr = cmd[a, 0], cmd[a, 1], cmd[a, 2], yaw_cmd[a]
+    # the reference to rounding; tested to 1e-12). Two drones go through the substeps
+    # side by side, so that the core overlaps their independent chains (~2x faster; the
+    # same operations per drone, the same numbers).
+    ivt = 1.0 / vel_tau
+    iyt = 1.0 / yaw_tau
+    a2 = amax_xy * amax_xy
+    n_a = pos.shape[0]
+    for a in range(0, n_a, 2):
+        b = a + 1 if a + 1 < n_a else a  # an odd last drone is integrated twice, stored once
+        s0 = (pos[a, 0], pos[a, 1], pos[a, 2], vel[a, 0], vel[a, 1], vel[a, 2], yaw[a],
+              yaw_rate[a])
+        s1 = (pos[b, 0], pos[b, 1], pos[b, 2], vel[b, 0], vel[b, 1], vel[b, 2], yaw[b],
+              yaw_rate[b])
         for _ in range(substeps):
-            ax = (cx - vx) * inv_vel_tau
-            ay = (cy - vy) * inv_vel_tau
-            az = (cz - vz) * inv_vel_tau
-            ah2 = ax * ax + ay * ay
-            if ah2 > amax_xy2:
-                sc = amax_xy / math.sqrt(ah2)
-                ax *= sc
-                ay *= sc
-            az = min(max(az, -amax_z), amax_z)
-            vx += ax * dt
-            vy += ay * dt
-            vz += az * dt
-            px += vx * dt
-            py += vy * dt
-            pz += vz * dt
-            ya = min(max((cyr - yr) * inv_yaw_tau, -amax_yaw), amax_yaw)
-            yr += ya * dt
-            y += yr * dt
-            # Wrap to [-pi, pi): the reference's (y + pi) % 2 pi - pi, without the division
-            # in the common case (equal to rounding; tested).
-            if y >= math.pi or y < -math.pi:
-                y = (y + math.pi) % _TWO_PI - math.pi
-        p = (px, py, pz)
-        v = [vx, vy, vz]
-        for i in range(3):
-            x = p[i]
-            if x < box_lo[i]:
-                x = box_lo[i]
-                if v[i] < 0.0:
-                    v[i] = 0.0
-            elif x > box_hi[i]:
-                x = box_hi[i]
-                if v[i] > 0.0:
-                    v[i] = 0.0
-            pos[a, i] = x
-            vel[a, i] = v[i]
-        yaw[a] = y
-        yaw_rate[a] = yr
+            s0 = _substep(s0[0], s0[1], s0[2], s0[3], s0[4], s0[5], s0[6], s0[7], cmd[a, 0],
+                          cmd[a, 1], cmd[a, 2], yaw_cmd[a], dt, ivt, amax_xy, a2, amax_z, iyt,
+                          amax_yaw)
+            s1 = _substep(s1[0], s1[1], s1[2], s1[3], s1[4], s1[5], s1[6], s1[7], cmd[b, 0],
+                          cmd[b, 1], cmd[b, 2], yaw_cmd[b], dt, ivt, amax_xy, a2, amax_z, iyt,
+                          amax_yaw)
+        _store_boxed(pos, vel, yaw, yaw_rate, a, s0, box_lo, box_hi)
+        if b != a:
+            _store_boxed(pos, vel, yaw, yaw_rate, b, s1, box_lo, box_hi)
 
 
 @njit(cache=True)

@@ -19,7 +19,7 @@ from aircap.task.variants import VARIANTS, make_config
 
 def test_integrate_matches_reference_dynamics():
     rng = np.random.default_rng(0)
-    b = 300
+    b = 301  # odd: the kernel integrates drones in pairs
     pos = rng.uniform(-5, 5, (b, 3)) + [0, 0, 6.5]
     vel = rng.uniform(-4, 4, (b, 3))
     yaw = rng.uniform(-np.pi, np.pi, b)
