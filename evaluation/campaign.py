@@ -334,7 +334,7 @@ FAST_NOTES = ("Safety interventions: the fast model has no safety layer in the l
 
 def write_outputs(results: list[JobResult], out: Path, meta: dict, *,
                   title: str = "# aircap evaluation campaign", notes: tuple = FAST_NOTES,
-                  extra_cols: tuple = (), sections: tuple = ()) -> dict:
+                  extra_cols: tuple = (), sections: tuple = (), figure_prefix: str = "") -> dict:
     """report.md, the figure 5/6 PNGs, steps.parquet and summary.json of ``results`` in
     ``out``; ``notes`` (paragraphs), ``extra_cols`` (see :func:`_table`) and ``sections``
     (lists of report lines, e.g. a fast-model vs SITL comparison) let the SITL campaign
@@ -351,7 +351,7 @@ def write_outputs(results: list[JobResult], out: Path, meta: dict, *,
         rs = [r for r in results if r.num_drones == k]
         lines += [f"## {k} drone{'s' if k > 1 else ''}", ""] + _table(rs, extra_cols) + [""]
         name = "fig5_single.png" if k == 1 else ("fig6_multi.png" if k == 2 else f"fig_k{k}.png")
-        _figure(rs, out / name, f"{k} drone{'s' if k > 1 else ''}")
+        _figure(rs, out / name, f"{figure_prefix}{k} drone{'s' if k > 1 else ''}")
         lines += [f"![{name}]({name})", ""]
     mpcs = [r for r in results if "mpc_solve" in r.extra]
     if mpcs:

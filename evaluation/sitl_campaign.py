@@ -704,6 +704,9 @@ def aggregate(job: Job, outcomes: list[RunOutcome], env_variant: str | None,
         "run_wall_s": [round(o.wall_s, 1) for o in outcomes],
         "first_track_t_s": [o.extra.get("first_track_t_s") for o in ok],
     }
+    if any("camera_server" in o.extra for o in outcomes):  # detector runs
+        extra["camera_server"] = [o.extra.get("camera_server", "") for o in outcomes]
+        extra["detector"] = [o.extra.get("detector", []) for o in outcomes]
     err = arrays["estimate_error_m"][rec]
     err_f = err[np.isfinite(err)]
     extra["estimate_error_median_m"] = float(np.median(err_f)) if err_f.size else None
@@ -787,7 +790,8 @@ def run_sitl_campaign(methods: list[str], out: str | Path, runs: int = 3,
         sections.append(_claims_side_by_side(
             check_claims([r for r in results if not r.extra.get("failed")]), fast["claims"]))
     summary = write_outputs(results, out, meta, title="# aircap evaluation campaign: SITL",
-                            notes=tuple(notes), extra_cols=extra_cols, sections=tuple(sections))
+                            notes=tuple(notes), extra_cols=extra_cols, sections=tuple(sections),
+                            figure_prefix=f"SITL ({st.observe}): ")
     return summary
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -204,5 +205,12 @@ def test_sitl_campaign_on_local_ray_with_the_detector(tmp_path):
     assert (out / "report.md").is_file() and (out / "fig5_single.png").is_file()
     assert "estimate err median m" in (out / "report.md").read_text()
     assert math.isfinite(r["mpe_median_m"]) and r["visible_any"] > 0.3
-    # the estimate came from the cameras, not the truth: finite, and not exact
-    assert r["estimate_error_median_m"] is not None and 0.0 < r["estimate_error_median_m"] < 3.0
+    # the person came from the cameras: frames rendered, decoded and the person detected
+    # in some (one drone with chest and back markers only: not in every frame); where the
+    # loop had an estimate it is near the truth but not the truth itself
+    (counters,) = r["detector"][0]
+    got = {k: int(v) for k, v in re.findall(r"(\w+) (\d+)", counters)}
+    assert got.get("frames", 0) >= 5 and got.get("detected", 0) >= 1, counters
+    assert "frames" in r["camera_server"][0]
+    e = r["estimate_error_median_m"]
+    assert e is None or 0.0 < e < 3.0
