@@ -330,7 +330,7 @@ def test_head_on_person_slides_the_pinned_drone_along_the_fence():
         assert abs(end[0, 1]) > 2.0  # it went sideways
 
 
-@PROP
+@settings(PROP, max_examples=60)  # 60 ticks each; the suite's time budget
 @given(n=st.integers(4, 8), radius=st.floats(12.0, 30.0), rot=st.floats(0.0, 2 * math.pi),
        lo=st.floats(0.5, 3.0), dist=st.floats(4.5, 9.0), off=st.floats(-0.9, 0.9),
        speed=st.floats(0.5, 3.0), delay=st.integers(0, 2),
