@@ -22,12 +22,26 @@ How it keeps the vehicle safe (the argument the property tests check):
    age x the person's worst-case speed, at which the person is assumed to close in. Two
    layers: an envelope (plus a margin and k x the estimate's sigma) that yields to the
    fence, and a core (plus 1 sigma) that yields to nothing.
+   The keep-out's half-space is normally the one through the cylinder's nearest point
+   (the most clearance). Any other plane separating the stop point from the cylinder
+   keeps the vehicle out as well, and when the nearest one points through a fence or
+   altitude limit (a drone pinned against the fence, the person walking at it) it leaves
+   no command where sliding along the fence or climbing over the person would: then a
+   few turned and tilted planes are scored against the fence's half-planes and the one
+   with the most slack is used (``_escape_plane``), early enough that the vehicle starts
+   sliding while it still can.
 5. The caps are half-spaces on u; they are enforced by cyclic projection (POCS) after the
-   speed limits and the shaping ball, with the half-spaces last (they win a conflict;
-   among them the person keep-out's core wins, then the fence, then the keep-out's
-   envelope (margin, k sigma), then separation), and solved
-   exactly on the active limits when the projection stalls. Any input that is not finite
-   gives a hold.
+   speed limits and the shaping ball, with the half-spaces last, and solved exactly on
+   the active limits when the projection stalls. Any input that is not finite gives a
+   hold.
+6. When no command meets every limit (the person, assumed to close at
+   ``person_max_speed_m_s``, corners the drone against the fence faster than it can slide
+   away), the priority is explicit: the person keep-out's core (the configured cylinder
+   + 1 sigma + staleness) wins over everything, then the fence, then the keep-out's
+   envelope (margin, k sigma), then separation. A person may be hurt by a drone; a fence
+   margin crossed for a moment hurts no one, and the breach raises the failsafe
+   (``fence_breach``, FailsafeInputs.fence_breached). The ``infeasible`` intervention
+   reports every such tick.
 
 Pure code: no I/O, no clock (``now`` is an argument), plain Python floats for speed
 (3-vectors are cheaper as floats than as numpy arrays at this size: measured by the
