@@ -86,9 +86,10 @@ class DetectorConfig:
     accel_psd: float = 2.0
     # Pointing uncertainty of a frame's pose (attitude telemetry interpolated to the frame's
     # time), rad: widens each measurement so that the filter averages pose jitter instead of
-    # following it. 0.02 with capture stamps; ~0.05 for arrival-stamped streams whose
-    # latency varies by 100 ms (the attitude then belongs to another instant).
-    pointing_std_rad: float = 0.02
+    # following it. Still 0.05 with capture stamps: the telemetry's own time stamps are its
+    # arrival, and at the 20-25 deg depression a 12-18 m view has, 1 deg of pitch is ~1 m of
+    # range (with 0.02 the SITL estimate jumped by metres on single frames).
+    pointing_std_rad: float = 0.05
     share: bool = True  # share measurements with teammates (siblings and swarm channel)
 
     def __post_init__(self):
