@@ -1671,6 +1671,7 @@ def benchmark(num_scenes: int = 4096, num_drones: int = 2, reps: int = 20,
     drone[..., :2] += people.position[:, None, :2]
     cam_pos, r = FIREFLY.pose_world(drone, az + np.pi)
     cfg = MocapModelConfig()
+    rng_sfc = np.random.Generator(np.random.SFC64(seed))  # the environment's (inline draws)
     uv, vis = detect_2d(cfg, FIREFLY, joints, cam_pos, r, people.yaw, rng)
     est, valid = multiview_estimate(cfg, FIREFLY, joints, cam_pos, r, people.yaw, rng)
     cases = {
@@ -1687,7 +1688,7 @@ def benchmark(num_scenes: int = 4096, num_drones: int = 2, reps: int = 20,
         # geometry once, detector + triangulation and fusion errors, noise drawn inside
         "scene_errors(tri+multi)": lambda: scene_errors(cfg, FIREFLY, joints, cam_pos, r,
                                                         people.yaw, False, True, k > 1,
-                                                        rng=rng),
+                                                        rng=rng_sfc),
         "detect_2d_numpy (reference)": lambda: detect_2d_numpy(cfg, FIREFLY, joints, cam_pos,
                                                                r, people.yaw, rng),
         "triangulate_numpy (reference)": lambda: triangulate_numpy(FIREFLY, uv, vis, cam_pos, r),
