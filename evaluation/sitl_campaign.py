@@ -325,17 +325,25 @@ def _fly_and_score(job, run, seed, duration_s, st: SitlSettings, slot, out_dir: 
                     follow_target=FeedConfig(bind=f"{host}:{base + 61}"),
                     detector=det, safety=safety, source=f"aircap eval --sitl ({job.label})")
     _warm_up(runtime, variant or "1.4", k, cfg)
-    lines: list[str] = []
+    lines: list[str] = []  # what the app says; stamps: (wall s, simulated s, line)
+    stamps: list[tuple[float, float, str]] = []
+    w0 = time.perf_counter()
+
+    def say(x: str) -> None:
+        lines.append(x)
+        stamps.append((time.perf_counter() - w0, float(world.t), x))
+
     # MAVSDK's C++ core logs every connection event to stderr: into the run's folder, so a
     # campaign of many runs keeps the terminal for the results.
     saved = _redirect_stderr(run_dir / "mavsdk.log")
     try:
         code, stats, app = asyncio.run(_fly(world, cfg, runtime, st, base, run_dir, k,
-                                            duration_s, lines))
+                                            duration_s, say))
     finally:
         _restore_stderr(saved)
         shutil.rmtree(sock_dir, ignore_errors=True)
-    (run_dir / "app.out").write_text("\n".join(lines) + "\n")
+    (run_dir / "app.out").write_text("".join(f"[wall {w:7.2f} s, sim {t:7.2f} s] {x}\n"
+                                             for w, t, x in stamps))
     extra = {"exit_code": code, "sim_s": round(float(stats.get("sim_s", math.nan)), 2),
              "world_realtime_factor": float(stats.get("realtime_factor", math.nan)),
              "missed_ticks": int(getattr(app, "missed_ticks", 0)),
@@ -515,7 +523,7 @@ class _WorldThread:
         return self.stats
 
 
-async def _fly(world, cfg, runtime, st: SitlSettings, base, run_dir: Path, k, duration_s, lines):
+async def _fly(world, cfg, runtime, st: SitlSettings, base, run_dir: Path, k, duration_s, say):
     import subprocess
 
     from aircap.flight.app import FlightApp
@@ -528,7 +536,7 @@ async def _fly(world, cfg, runtime, st: SitlSettings, base, run_dir: Path, k, du
     cams = None
     clock = WorldClock(world, st.speed) if st.clock == "world" else None
     app = FlightApp(cfg, clock=clock, runtime=runtime, fence=default_fence_for_campaign(),
-                    say=lines.append)
+                    say=say)
     try:
         if st.observe == "detector":
             cams = await asyncio.create_subprocess_exec(
@@ -540,7 +548,7 @@ async def _fly(world, cfg, runtime, st: SitlSettings, base, run_dir: Path, k, du
         try:
             code = await asyncio.wait_for(app.run(), st.run_timeout_s(duration_s))
         except TimeoutError:
-            lines.append(f"TIMEOUT: the run did not end within {st.run_timeout_s(duration_s):.0f} "
+            say(f"TIMEOUT: the run did not end within {st.run_timeout_s(duration_s):.0f} "
                          f"s of wall time")
             code = -2
     finally:
