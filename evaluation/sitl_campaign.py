@@ -261,6 +261,12 @@ def _fly_and_score(job, run, seed, duration_s, st: SitlSettings, slot, out_dir: 
 
     variant, trained_team = _policy_variant(job)
     env_cfg = make_config(variant) if variant else None
+    if env_cfg is not None and env_cfg.camera.name != "firefly":
+        # The campaign world flies PX4-like multirotors with the Firefly camera; a Tello
+        # policy (tello-1, tello-2) needs the Tello emulator and its camera model.
+        return RunOutcome(job.label, run, False, -1,
+                          f"variant {variant} is for the {env_cfg.camera.name} camera: the SITL "
+                          f"campaign flies PX4-like vehicles with the firefly camera")
     k = env_cfg.num_drones if env_cfg is not None else 1
     person_seed = heldout_seeds(run + 1)[run]
     rng = np.random.default_rng([seed, run, 7])
