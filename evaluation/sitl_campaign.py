@@ -817,7 +817,8 @@ SITL_NOTE = (
     "take off 8 m from the person, so a run scores a stretch of the same trajectory that "
     "starts some seconds later than the fast model's. Safety interventions: ticks at which "
     "the safety filter changed a command. Steps not flown: ticks the loop missed or spent "
-    "out of tracking; they are left out of the figures.")
+    "out of tracking; they are left out of the figures. Wall s: the method's runs' wall "
+    "times added up (runs fly in parallel).")
 
 
 def _f(x, nd=2):
