@@ -452,6 +452,14 @@ class FlightApp:
     async def _track(self):
         fl = self.cfg.flight
         period = fl.period_s
+        # Everything allocated so far (modules, policy, plugins) is long-lived: freeze it, so
+        # that a full collection during the flight only walks what the flight allocates
+        # (a full collection of the start-up heap, ~50k objects, takes 25-30 ms here).
+        # No gc.collect() first: freezing is O(1), a collection is itself such a stall (on
+        # the big heap of a long test run, seconds of simulated time with the SITL in this
+        # loop); the little garbage frozen with the rest is released by unfreeze() below.
+        gc.freeze()
+        gc.callbacks.append(self._gc_timer)
         t0 = self.clock.now()
         end_t = t0 + fl.duration_s if fl.duration_s > 0 else math.inf
         k = 0
@@ -459,12 +467,6 @@ class FlightApp:
                                  on_trip=lambda why: self.say(f"WATCHDOG: {why}"))
         self.watchdog.start()
         wd_seen = 0
-        # Everything allocated so far (modules, policy, plugins) is long-lived: freeze it, so
-        # that a full collection during the flight only walks what the flight allocates
-        # (a full collection of the start-up heap, ~50k objects, takes 25-30 ms here).
-        gc.collect()
-        gc.freeze()
-        gc.callbacks.append(self._gc_timer)
         try:
             while not self.stop_event.is_set():
                 k += 1
