@@ -328,4 +328,7 @@ def test_drones_never_leave_the_box(seed, variant):
         assert (env.pos[..., 2] >= lo).all() and (env.pos[..., 2] <= hi).all()
         assert (np.abs(env.pos[..., :2]) <= cfg.arena_half_m).all()
         assert np.isfinite(obs).all()
-        assert (np.hypot(env.vel[..., 0], env.vel[..., 1]) <= cfg.action.max_vxy_m_s + 1e-9).all()
+        # the action is clipped per axis in the heading frame (kernels.commands), so the
+        # horizontal speed is bounded by sqrt(2) x the per-axis limit in any frame
+        vmax = math.sqrt(2.0) * cfg.action.max_vxy_m_s
+        assert (np.hypot(env.vel[..., 0], env.vel[..., 1]) <= vmax + 1e-9).all()
