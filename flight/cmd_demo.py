@@ -58,6 +58,9 @@ def add_arguments(p) -> None:
                    help="--target detector: the person also wears shoulder markers (3, 4)")
     p.add_argument("--camera-port", type=int, default=8554,
                    help="--target detector: the SITL camera server's HTTP port (8554)")
+    p.add_argument("--search-orbit", type=float, default=0.0, metavar="S",
+                   help="--target detector: detector.search_orbit_s (0 = off): fly the "
+                        "formation around the lost person's last point for up to S s")
 
 
 class SimPerson:
@@ -311,8 +314,9 @@ def run_demo_sitl(args) -> dict:
         if args_target == "detector":
             detector_table = (f'\n[detector]\nkind = "aruco"\ncamera = "http://127.0.0.1:'
                               f'{args.camera_port}/cam/{i}"\nrate_hz = {args.camera_rate}\n'
-                              # render p50 ~30 ms + JPEG + loopback + decode + mocap age
-                              f'frame_latency_s = 0.08\n')
+                              # only for frames without a capture stamp (X-Timestamp)
+                              f'frame_latency_s = 0.08\n'
+                              f'search_orbit_s = {getattr(args, "search_orbit", 0.0)}\n')
         text = f"""# written by aircap demo
 [drone]
 id = {i + 1}

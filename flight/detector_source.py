@@ -79,6 +79,14 @@ class DetectorConfig:
     lost_after_s: float = 2.0
     max_coast_s: float = 6.0
     coast_sigma: float = 1.5
+    # Off by default (0): after the coasting, keep giving the loop the track's position
+    # frozen at lost_after_s past the last measurement, standing still, for up to this long
+    # after that measurement, so the policy goes on flying its formation around where the
+    # person was (its views change: a chest or back marker comes into a side-on camera)
+    # instead of the failsafe's hold. The loop's person age (and so the failsafe's hold and
+    # return) only starts after it; the safety filter's person keep-out is kept from the
+    # frozen point, not the person: an option for the SITL and open spaces.
+    search_orbit_s: float = 0.0
     # The filter's white-acceleration density, (m/s^2)^2/Hz. 2.0 lets the gate take a walker
     # who stops at a goal, turns and walks off at up to 3 m/s; 0.5 (a spread of 1.6 m instead
     # of 2.9 m after 2 s without a measurement, so longer coasting) gated those out and lost
@@ -108,6 +116,8 @@ class DetectorConfig:
             v = getattr(self, n)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"detector.{n} must be a finite number > 0, got {v!r}")
+        if not (math.isfinite(self.search_orbit_s) and 0 <= self.search_orbit_s <= 60):
+            raise ValueError("detector.search_orbit_s must be in [0, 60] s")
         if self.max_coast_s < self.lost_after_s:
             raise ValueError("detector.max_coast_s must be >= detector.lost_after_s")
         if not (math.isfinite(self.pointing_std_rad) and 0 <= self.pointing_std_rad < 0.5):
@@ -222,7 +232,7 @@ class DetectorCore:
         self._lock = threading.Lock()
         self.counters = {"frames": 0, "bad_frames": 0, "no_pose": 0, "empty": 0,
                          "detected": 0, "detector_errors": 0, "stamped": 0, "foreign_stamps": 0,
-                         "coasted": 0, "coast_lost": 0}
+                         "coasted": 0, "coast_lost": 0, "orbit_ticks": 0}
         cam = cfg.camera_config
         # the smaller half field of view (the Firefly's vertical 20 deg): the frame's margin
         self._tan_half_fov = min(cam.width_px / (2 * cam.fx_px), cam.height_px / (2 * cam.fy_px))
@@ -305,7 +315,10 @@ class DetectorCore:
         """The person at ``now``, None while lost (see ``DetectorConfig.lost_after_s``)."""
         with self._lock:
             e = self.tracker.estimate(now)
-            if e is None or now - self.tracker.kf.last_update_s <= self.cfg.lost_after_s:
+            if e is None:
+                self._coasting = False
+                return self._orbit_point(now)
+            if now - self.tracker.kf.last_update_s <= self.cfg.lost_after_s:
                 self._coasting = False
                 return e
             pose = self.poses.latest()
@@ -318,7 +331,25 @@ class DetectorCore:
             elif self._coasting and not keep:
                 self.counters["coast_lost"] += 1  # ... that ended lost
             self._coasting = keep
-            return e if keep else None
+            if keep:
+                return e
+            return self._orbit_point(now)
+
+    def _orbit_point(self, now: float) -> PersonEstimate | None:
+        """The frozen search point of ``search_orbit_s`` (caller holds the lock), or None."""
+        kf = self.tracker.kf
+        last = kf.last_update_s
+        if (self.cfg.search_orbit_s <= 0 or not kf.initialised
+                or not now - last <= self.cfg.search_orbit_s):
+            return None
+        x, P = kf.predict(min(now, last + self.cfg.lost_after_s))
+        yaw = kf.heading()
+        self.counters["orbit_ticks"] += 1
+        return PersonEstimate(t_s=now, position_enu_m=tuple(float(v) for v in x[:3]),
+                              velocity_enu_m_s=(0.0, 0.0, 0.0),
+                              yaw_rad=yaw if math.isfinite(yaw) else 0.0,
+                              position_std_m=float(math.sqrt(max(P[0, 0], P[1, 1]))),
+                              source="detector-search")
 
 
 class DetectorPersonSource:

@@ -363,3 +363,16 @@ def test_search_hint_is_the_prediction_at_the_end_of_coasting():
     assert c.search_hint(9.0) == c.search_hint(11.0)
     assert c.search_hint(12.5) is None
     assert _core().search_hint(1.0) is None  # no track yet
+
+
+def test_search_orbit_keeps_a_frozen_standing_point_then_lets_go():
+    off = _fed_core()
+    assert off.estimate(2.0 + 9.0) is None  # default: no orbit point
+    c = _fed_core(search_orbit_s=15.0)
+    e = c.estimate(2.0 + 9.0)  # coasting is long over: the frozen point, standing still
+    assert e is not None and e.source == "detector-search"
+    assert e.position_enu_m[0] == pytest.approx(4.0, abs=0.2)  # 2 s past the last one
+    assert e.velocity_enu_m_s == (0.0, 0.0, 0.0)
+    assert c.estimate(2.0 + 15.5) is None and c.counters["orbit_ticks"] == 1
+    with pytest.raises(ValueError, match="search_orbit_s"):
+        DetectorConfig(camera="x", search_orbit_s=-1.0)
