@@ -1,6 +1,7 @@
 """Unit tests of the flight app's pure cores (no sockets, scripted time)."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -519,3 +520,144 @@ def test_begin_batch_equals_one_drone_at_a_time(team):
         if o1 is not None:
             assert o2.shape == (1, spec.dim) and np.array_equal(o1, o2)
     assert sum(o is not None for o, _ in many) == (3 if team == 3 else 4)
+
+
+class _FakeTelemetry:
+    """MAVSDK's synchronous getters: the newest sample of each message, NaN before any."""
+
+    def __init__(self):
+        from types import SimpleNamespace as NS
+
+        self.NS = NS
+        self.pos = NS(latitude_deg=math.nan, longitude_deg=math.nan, absolute_altitude_m=math.nan)
+        self.vel = NS(north_m_s=0.0, east_m_s=0.0, down_m_s=0.0)
+        self.q = NS(w=math.nan, x=math.nan, y=math.nan, z=math.nan, timestamp_us=0)
+        self.calls = 0
+
+    def position(self):
+        self.calls += 1
+        return self.pos
+
+    def velocity_ned(self):
+        return self.vel
+
+    def attitude_quaternion(self):
+        return self.q
+
+    def armed(self):
+        return True
+
+    def in_air(self):
+        return True
+
+    def battery(self):
+        return self.NS(remaining_percent=80.0)
+
+    def health(self):
+        return None
+
+    def flight_mode(self):
+        return "OFFBOARD"
+
+
+def test_mavsdk_link_polls_latest_samples_and_ages_a_frozen_link():
+    """No stream: the pose is read from MAVSDK's latest values; the link is heard only when a
+    sample changed, so a link whose values stop changing ages out."""
+    pytest.importorskip("pymap3d")
+    import pymap3d
+
+    from aircap.flight.mavsdk_link import MavsdkLink
+
+    class Clock:
+        is_sim = False
+        t = 100.0
+
+        def now(self):
+            return self.t
+
+    clock = Clock()
+    fl = FlightConfig()
+    link = MavsdkLink(DroneConfig(1, "px4", url="udpin://127.0.0.1:1"), fl, clock)
+    tel = link._tel = _FakeTelemetry()
+    assert link.state() is None and link.link_age(clock.t) == math.inf  # no fix yet
+    lat, lon, alt = pymap3d.enu2geodetic(3.0, -4.0, 6.0, *fl.origin_lla)
+    tel.pos = tel.NS(latitude_deg=float(lat), longitude_deg=float(lon), absolute_altitude_m=float(alt))
+    tel.q = tel.NS(w=1.0, x=0.0, y=0.0, z=0.0, timestamp_us=1000)
+    tel.vel = tel.NS(north_m_s=1.0, east_m_s=2.0, down_m_s=-0.5)
+    link._polled_mono = -math.inf
+    s = link.state()
+    assert s.position_enu_m == pytest.approx((3.0, -4.0, 6.0), abs=1e-6)
+    assert s.velocity_enu_m_s == pytest.approx((2.0, 1.0, 0.5))
+    assert s.yaw_rad == pytest.approx(math.pi / 2)  # NED yaw 0 (north) is ENU yaw +90 deg
+    assert link.link_age(clock.t) == 0.0
+    clock.t = 101.5  # the same sample again: not heard
+    link._polled_mono = -math.inf
+    assert link.link_age(clock.t) == pytest.approx(1.5)
+    tel.q = tel.NS(w=1.0, x=0.0, y=0.0, z=0.0, timestamp_us=2000)  # a new message
+    link._polled_mono = -math.inf
+    assert link.link_age(clock.t) == 0.0
+    n = tel.calls
+    link.state(), link.state(), link.link_age(clock.t)  # within POLL_MIN_S: one read
+    assert tel.calls - n <= 1
+    link._poll_status()
+    assert link.armed and link.in_air and link.battery_remaining == pytest.approx(0.8)
+    assert link.vehicle_mode == "OFFBOARD"
+
+
+def test_mavsdk_link_sender_thread_latest_wins_and_counts_slow_calls():
+    import threading
+
+    pytest.importorskip("mavsdk")
+    from aircap.flight.mavsdk_link import MavsdkLink
+
+    class Offboard:
+        def __init__(self):
+            self.sent = []
+            self.gate = threading.Event()
+            self.gate.set()
+
+        def set_velocity_body(self, v):
+            self.gate.wait(5.0)
+            self.sent.append((v.forward_m_s, v.right_m_s, v.down_m_s, v.yawspeed_deg_s))
+
+    class Clock:
+        is_sim = False
+
+        def now(self):
+            return 0.0
+
+    link = MavsdkLink(DroneConfig(1, "px4", url="udpin://127.0.0.1:1"),
+                      FlightConfig(setpoint_timeout_s=0.05), Clock())
+    off = link._off = Offboard()
+    link.mode = "offboard"
+    link._sender_thread = threading.Thread(target=link._send_loop, daemon=True)
+    link._sender_thread.start()
+    try:
+        link.set_command(VelocityCommand(0.0, (1.0, 2.0, 0.5), 0.1))
+        for _ in range(200):
+            if off.sent:
+                break
+            time.sleep(0.01)
+        assert off.sent == [pytest.approx((1.0, -2.0, -0.5, -math.degrees(0.1)))]
+        off.gate.clear()  # the next call hangs: later commands wait, the newest wins
+        link.set_command(VelocityCommand(0.1, (0.3, 0.0, 0.0), 0.0))
+        for _ in range(500):  # until the sender is inside the (hanging) call
+            if not math.isnan(link._send_t0):
+                break
+            time.sleep(0.01)
+        time.sleep(0.1)
+        link.set_command(VelocityCommand(0.2, (0.4, 0.0, 0.0), 0.0))
+        link.set_command(VelocityCommand(0.3, (0.5, 0.0, 0.0), 0.0))
+        assert link.setpoint_timeouts == 2
+        off.gate.set()
+        for _ in range(200):
+            if len(off.sent) >= 3:
+                break
+            time.sleep(0.01)
+        assert [s[0] for s in off.sent] == pytest.approx([1.0, 0.3, 0.5])
+        assert link.setpoints_sent == 3 and len(link.send_latency_s) == 3
+    finally:
+        link._closing = True
+        link._cmd_wake.set()
+        link._sender_thread.join(2.0)
+    assert not link._sender_thread.is_alive()
