@@ -524,7 +524,8 @@ class SafetyFilter:
         the disk and the fence half-planes is solved exactly by enumerating its vertices
         (line-line and line-circle points, plus the disk's own maximiser): with at most
         ~5 half-planes a closed form is cheaper than any general solver's call overhead
-        (scipy.optimize.linprog takes ~1 ms a call). Returns (env, core) limits as
+        (scipy.optimize.linprog with HiGHS: 2.7 ms of CPU a call here, measured under
+        load; this whole search takes ~16 us). Returns (env, core) limits as
         _person_limits does."""
         hs = []
         hi_z = vzmax
