@@ -42,9 +42,11 @@ class ActionLimit:
     value: float
     setting: str  # the config key that sets it, e.g. "[safety] max_speed_xy_m_s"
     tello: bool  # the limit is a Tello link's (the shipped tello-* policies fit its default)
+    meaning: str = ""  # what the setting is, e.g. "the speed of rc share 100"
 
     def describe(self) -> str:
-        return f"{self.field} {self.value:g} {_UNITS[self.field]} is {self.setting}"
+        s = f"{self.field} {self.value:g} {_UNITS[self.field]} is {self.setting}"
+        return f"{s}, {self.meaning}" if self.meaning else s
 
     def fix(self) -> str:
         hint = (
@@ -66,16 +68,28 @@ def action_limits(cfg: AppConfig) -> dict[str, ActionLimit]:
             continue  # MAVSDK / kinematic: only the safety layer limits the command
         for f in FIELDS:
             key = _TELLO_KEYS[f]
-            what = "rc share 100" if f != "max_yaw_rate_rad_s" else "yaw rc share 100"
+            what = "the speed" if f != "max_yaw_rate_rad_s" else "the yaw rate"
             cands[f].append(
                 ActionLimit(
-                    f, float(getattr(d.tello, key)), f"drone {d.id}'s tello.{key} ({what})", True
+                    f,
+                    float(getattr(d.tello, key)),
+                    f"drone {d.id}'s tello.{key}",
+                    True,
+                    f"{what} of rc share 100",
                 )
             )
     safety = cfg.safety_config()
     for f in FIELDS:
         key = _SAFETY_KEYS[f]
-        cands[f].append(ActionLimit(f, float(getattr(safety, key)), f"[safety] {key}", False))
+        cands[f].append(
+            ActionLimit(
+                f,
+                float(getattr(safety, key)),
+                f"[safety] {key}",
+                False,
+                "the safety layer's command limit",
+            )
+        )
     return {f: min(c, key=lambda lim: lim.value) for f, c in cands.items()}
 
 
