@@ -242,7 +242,8 @@ class BatchedMocapEnv:
             self.person = TrajectoryPerson(self._trajectory, self.num_scenes, self.dt)
         else:
             self.person = PersonBatch(
-                self.cfg.person, self.num_scenes, np.random.Generator(np.random.PCG64(s_person))
+                self.cfg.person, self.num_scenes, np.random.Generator(np.random.PCG64(s_person)),
+                use_kernel=self.use_kernels,
             )
 
     def reset(self, seed: int | None = None) -> np.ndarray:

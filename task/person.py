@@ -184,14 +184,23 @@ def _skeleton_loop(position, yaw, phase, speed, height, out):
             out[i, j, 1] = 0.0
             out[i, j, 2] = 0.0
         out[i, 1, 2] = _HEAD_DZ
+        # theta and alpha change sign between the sides (sign x a x s is exact negation), and
+        # libm's sin is odd, cos even, bit for bit: their sin/cos once per person, not per side
+        # (4 of 21 libm calls; tests/test_person.py checks equality with skeleton_joints).
+        t_a = a_hip * s
+        st_a = np.sin(t_a)
+        ct_a = np.cos(t_a)
+        al_a = a_arm * s
+        sa_a = np.sin(al_a)
+        ca_a = np.cos(al_a)
         for side in range(2):
             sign = 1.0 if side == 0 else -1.0
             theta = sign * a_hip * s
             swing = 0.5 * (1.0 + sign * c)
             kappa = a_knee * swing * swing
             hy = sign * _HIP_DY
-            knee_x = _THIGH * np.sin(theta)
-            knee_z = _HIP_DZ - _THIGH * np.cos(theta)
+            knee_x = _THIGH * (sign * st_a)
+            knee_z = _HIP_DZ - _THIGH * ct_a
             out[i, 8 + side, 1] = hy
             out[i, 8 + side, 2] = _HIP_DZ
             out[i, 10 + side, 0] = knee_x
@@ -202,8 +211,8 @@ def _skeleton_loop(position, yaw, phase, speed, height, out):
             out[i, 12 + side, 2] = knee_z - _SHANK * np.cos(theta - kappa)
             alpha = -sign * a_arm * s
             sh_y = sign * _SHOULDER_DY
-            el_x = _UPPER_ARM * np.sin(alpha)
-            el_z = _SHOULDER_DZ - _UPPER_ARM * np.cos(alpha)
+            el_x = _UPPER_ARM * (-sign * sa_a)
+            el_z = _SHOULDER_DZ - _UPPER_ARM * ca_a
             out[i, 2 + side, 1] = sh_y
             out[i, 2 + side, 2] = _SHOULDER_DZ
             out[i, 4 + side, 0] = el_x
@@ -222,6 +231,71 @@ def _skeleton_loop(position, yaw, phase, speed, height, out):
 
 _skeleton_kernel = (njit(cache=True, fastmath=False)(_skeleton_loop) if njit is not None
                     else _skeleton_loop)
+
+
+def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_left, time_s,
+               dt, turn_threshold, keep, gait_gain, height, goal_reach, reached):
+    """PersonBatch.step without the draws, one pass: fills ``reached`` (N,) and returns its
+    count; the caller draws the new goals and speeds in numpy (the same stream as before).
+
+    The same operations in the same order as PersonBatch._step_numpy (the reference),
+    hence the same numbers bit for bit (tests/test_person.py): math.hypot / math.atan2 /
+    math.sqrt are the libm calls numpy makes, and % on floats has numpy's remainder sign.
+    """
+    two_pi = 2.0 * np.pi
+    n_reached = 0
+    for i in range(position.shape[0]):
+        time_s[i] += dt
+        velocity[i, 0] = 0.0
+        velocity[i, 1] = 0.0
+        velocity[i, 2] = 0.0
+        standing = stand_left[i] > 0.0
+        stand_left[i] = max(stand_left[i] - dt, 0.0)
+        active = not standing
+        dx = goal[i, 0] - position[i, 0]
+        dy = goal[i, 1] - position[i, 1]
+        dist = math.hypot(dx, dy)
+        heading = math.atan2(dy, dx)
+        y0 = yaw[i]
+        err = (heading - y0 + np.pi) % two_pi - np.pi
+        turning = active and abs(err) > turn_threshold
+        walking = active and not turning
+        if walking:
+            new_yaw = heading
+        elif turning:
+            new_yaw = y0 + err * (1.0 - keep)
+        else:
+            new_yaw = y0
+        yaw[i] = (new_yaw + np.pi) % two_pi - np.pi
+        step_len = min(speed[i] * dt, dist) if walking else 0.0
+        if dist > 1e-12:
+            den = max(dist, 1e-12)
+            mx = dx / den * step_len
+            my = dy / den * step_len
+        else:
+            mx = 0.0
+            my = 0.0
+        position[i, 0] += mx
+        position[i, 1] += my
+        velocity[i, 0] = mx / dt
+        velocity[i, 1] = my / dt
+        hit = active and math.hypot(goal[i, 0] - position[i, 0],
+                                    goal[i, 1] - position[i, 1]) < goal_reach
+        reached[i] = hit
+        if hit:
+            n_reached += 1
+        # gait: the lagged speed drives the stride and the phase rate (gait_phase_rate)
+        v = step_len / dt
+        g = gait_speed[i] + (v - gait_speed[i]) * gait_gain
+        gait_speed[i] = g
+        sp = max(g, 0.0)
+        stride = min(_STRIDE_AT_REF * math.sqrt(sp / _REF_SPEED), _MAX_STRIDE_FRAC) * height
+        rate = two_pi * sp / stride if stride > 1e-9 else 0.0
+        phase[i] = (phase[i] + rate * dt) % two_pi
+    return n_reached
+
+
+_step_kernel = njit(cache=True)(_step_loop) if njit is not None else _step_loop
 
 
 def skeleton_joints_fast(position, yaw, phase, speed, height_m) -> np.ndarray:
@@ -339,9 +413,11 @@ class PersonBatch:
     ``speed`` (N,) walking speed for the current goal, ``gait_speed`` (N,) the lagged speed
     that drives the gait, ``phase`` (N,) gait phase, ``stand_left_s`` (N,),
     ``goals_reached`` (N,) counter. ``dropped_steps`` counts step() calls with a bad dt.
+    ``use_kernel=False`` steps with the plain numpy reference instead of the numba kernel.
     """
 
-    def __init__(self, cfg: PersonConfig, num_scenes: int, rng: np.random.Generator):
+    def __init__(self, cfg: PersonConfig, num_scenes: int, rng: np.random.Generator,
+                 use_kernel: bool = True):
         if not isinstance(cfg, PersonConfig):
             raise ValueError("PersonBatch needs a PersonConfig")
         if not (isinstance(num_scenes, (int, np.integer)) and num_scenes >= 1):
@@ -362,6 +438,10 @@ class PersonBatch:
         self.goals_reached = np.zeros(n, dtype=np.int64)
         self.time_s = np.zeros(n)
         self.dropped_steps = 0
+        # step() through the numba kernel (default) or the plain numpy reference: the same
+        # numbers and the same draws from rng, bit for bit
+        self.use_kernel = bool(use_kernel)
+        self._reached = np.zeros(n, dtype=np.bool_)
         self.reset()
 
     def reset(self, mask: np.ndarray | None = None) -> None:
@@ -407,8 +487,31 @@ class PersonBatch:
         if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
             self.dropped_steps += 1
             return
-        cfg = self.cfg
         dt = float(dt)
+        if not self.use_kernel:
+            self._step_numpy(dt)
+            return
+        cfg = self.cfg
+        if cfg.static:
+            self.time_s += dt
+            self.velocity[:] = 0.0
+            return
+        # the scalar factors computed as _step_numpy computes them (Python floats)
+        keep = (1.0 - cfg.turn_fraction) ** (cfg.turn_update_hz * dt)
+        gain = 1.0 - math.exp(-dt / cfg.gait_tau_s)
+        nr = _step_kernel(self.position, self.velocity, self.yaw, self.goal, self.speed,
+                          self.gait_speed, self.phase, self.stand_left_s, self.time_s, dt,
+                          cfg.turn_threshold_rad, keep, gain, float(cfg.height_m),
+                          cfg.goal_reach_m, self._reached)
+        if nr:
+            reached = self._reached
+            self.goal[reached] = draw_goals(cfg, self.rng, self.goal[reached])
+            self.speed[reached] = draw_speeds(cfg, self.rng, int(nr))
+            self.goals_reached[reached] += 1
+
+    def _step_numpy(self, dt: float) -> None:
+        """Plain numpy reference of the step kernel (tests/test_person.py checks equality)."""
+        cfg = self.cfg
         self.time_s += dt
         self.velocity[:] = 0.0
         if cfg.static:

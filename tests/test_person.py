@@ -112,8 +112,9 @@ def test_fast_skeleton_matches_reference(seed, m):
     pos = r.normal(0, 5, (m, 3))
     yaw, ph = r.uniform(-7, 7, m), r.uniform(-7, 7, m)
     sp, h = r.uniform(-1, 5, m), r.uniform(0.5, 2.5, m)
-    np.testing.assert_allclose(skeleton_joints_fast(pos, yaw, ph, sp, h),
-                               skeleton_joints(pos, yaw, ph, sp, h), atol=1e-12)
+    # bit for bit: the kernel shares sin/cos between the sides only where libm's sin is odd
+    np.testing.assert_array_equal(skeleton_joints_fast(pos, yaw, ph, sp, h),
+                                  skeleton_joints(pos, yaw, ph, sp, h))
 
 
 def test_batch_joints_match_pure_function():
@@ -366,3 +367,52 @@ def test_people_stay_in_the_arena_and_under_the_speed_cap(seed, dts, random_star
         assert np.all(np.hypot(*p.velocity[:, :2].T) <= cfg.max_speed_m_s + 1e-9)
         assert np.all(np.abs(p.yaw) <= np.pi)
         np.testing.assert_allclose(p.position[:, 2], cfg.pelvis_height_m)
+
+
+_STATE = ("position", "velocity", "yaw", "goal", "speed", "gait_speed", "phase", "stand_left_s",
+          "goals_reached", "time_s")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("kind", ["reference", "random_start", "static", "fast_goals"])
+def test_step_kernel_equals_the_numpy_reference(seed, kind):
+    """PersonBatch.step's numba kernel against its plain numpy reference (use_kernel=False):
+    the same state bit for bit and the same draws from the Generator, over hundreds of steps
+    with standing, turning on the spot, walking, goals reached, bad dts and partial resets."""
+    cfg = {
+        "reference": PersonConfig(),
+        "random_start": PersonConfig(start="random", stand_time_s=0.3),
+        "static": PersonConfig(static=True),
+        # big goal radius and wide speeds: many goals reached, many turns
+        "fast_goals": PersonConfig(goal_reach_m=3.0, speed_std_m_s=3.0, stand_time_s=0.0),
+    }[kind]
+    n = 256
+    a = PersonBatch(cfg, n, np.random.default_rng(seed))
+    b = PersonBatch(cfg, n, np.random.default_rng(seed), use_kernel=False)
+    assert a.use_kernel and not b.use_kernel
+    r = np.random.default_rng(1000 + seed)
+    turned = walked = 0
+    for t in range(300):
+        dt = float(r.choice([0.1, 0.05, 0.23])) if t % 7 else 0.1
+        if t == 150:
+            dt = float("nan")  # dropped and counted by both
+        if t in (100, 220):
+            mask = r.random(n) < 0.3
+            a.reset(mask)
+            b.reset(mask)
+        pos0, yaw0 = b.position.copy(), b.yaw.copy()
+        a.step(dt)
+        b.step(dt)
+        for f in _STATE:
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{f} step {t}")
+        still = np.all(b.position == pos0, axis=1)
+        turned += int(np.sum(still & (b.yaw != yaw0)))
+        walked += int(np.sum(~still))
+    assert a.dropped_steps == b.dropped_steps == 1
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state  # the same draws
+    if kind == "static":
+        assert turned == walked == 0 and a.goals_reached.sum() == 0
+    else:
+        # the paths were exercised: turns on the spot, walking and goals reached
+        assert turned > 100 and walked > 1000 and a.goals_reached.sum() > 50
+    np.testing.assert_array_equal(a.joints(), b.joints())
