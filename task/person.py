@@ -442,6 +442,7 @@ class PersonBatch:
         # numbers and the same draws from rng, bit for bit
         self.use_kernel = bool(use_kernel)
         self._reached = np.zeros(n, dtype=np.bool_)
+        self._height = np.full(n, float(cfg.height_m))
         self.reset()
 
     def reset(self, mask: np.ndarray | None = None) -> None:
@@ -557,8 +558,11 @@ class PersonBatch:
 
     def joints(self) -> np.ndarray:
         """(N, 14, 3) ENU joint positions of every person now."""
-        return skeleton_joints_fast(self.position, self.yaw, self.phase, self.gait_speed,
-                                    self.cfg.height_m)
+        # the kernel on the state arrays directly (C-contiguous float64 by construction):
+        # skeleton_joints_fast's argument checks and broadcasts cost ~1/4 of the kernel's time
+        out = np.empty((self.num_scenes, NUM_JOINTS, 3))
+        _skeleton_kernel(self.position, self.yaw, self.phase, self.gait_speed, self._height, out)
+        return out
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
