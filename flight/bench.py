@@ -18,8 +18,9 @@ app costs, whatever the machine's load), not only with the 5 ms.
 
 Per case: ``jitter_*`` is the tick's wake-up lateness; ``tick_out_*`` the lateness of the
 moment the commands are handed to the links (wake-up lateness + tick work);
-``setpoint_latency_*`` (MAVSDK only) from that hand-over to the setpoint call's return on
-the link's sender thread; ``gc_max_pause_ms`` the longest collector pause while tracking.
+``setpoint_latency_*`` (MAVSDK only) from each drone's ``set_command`` in the tick to the
+setpoint call's return on its link's sender thread (the senders are woken once the tick is
+done, so this includes the rest of the tick); ``gc_max_pause_ms`` the longest collector pause while tracking.
 """
 
 from __future__ import annotations
