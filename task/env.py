@@ -188,6 +188,7 @@ class BatchedMocapEnv:
         self._mocap_cfg = None
         self._noise = None  # mocap.SceneNoise arrays of the numpy path, made on first use
         self._err = None  # mocap.scene_errors output arrays, reused
+        self._eval_joints = None  # the person's joints of the last _evaluate_state
         need = [t for t in cfg.rewards.names if t in MOCAP_TERMS]
         try:
             from aircap.task import mocap as _mocap
@@ -262,6 +263,7 @@ class BatchedMocapEnv:
         if m == 0:
             return
         cfg, k, rng = self.cfg, self.num_drones, self._rng_reset
+        self._eval_joints = None
         self.person.reset(mask)
         # Drones on a circle around the person (reference: radius 8 m, altitude 8 m), spread
         # evenly with a random base angle and a little jitter so they do not start stacked.
@@ -286,6 +288,7 @@ class BatchedMocapEnv:
             raise ValueError(
                 f"actions must have shape ({self.num_agents}, {self.act_dim}), got {a.shape}"
             )
+        self._eval_joints = None  # the state moves on
         if self.use_kernels:
             self._advance_kernels(a)
         else:
@@ -307,9 +310,8 @@ class BatchedMocapEnv:
             info["final_obs"] = obs.copy()
             info["final_privileged"] = self.privileged()
             self._reset_scenes(done_s)
-            new = self._observe()
             agents = np.repeat(done_s, k)
-            obs[agents] = new[agents]
+            obs[agents] = self._observe(np.flatnonzero(done_s))
         else:
             info["final_obs"] = obs.copy()
             info["final_privileged"] = None
@@ -390,6 +392,8 @@ class BatchedMocapEnv:
         rc = cfg.rewards
         cam = cfg.camera
         joints = np.ascontiguousarray(self.person.joints())  # (N, 14, 3)
+        # privileged() of this state reuses them (PPO calls it after every step)
+        self._eval_joints = joints
         names = rc.names
         mo = self._mocap
         need_single = need_tri = need_mv = fused = False
@@ -546,21 +550,29 @@ class BatchedMocapEnv:
                 mo.joint_error(est, valid, truth, mo.JOINT_WEIGHTS))
 
     # -- observation and privileged state -----------------------------------------------
-    def _observe(self) -> np.ndarray:
-        n, k = self.num_scenes, self.num_drones
+    def _observe(self, scenes: np.ndarray | None = None) -> np.ndarray:
+        """Observations (A, D) of every agent, or only of the agents of ``scenes`` (indices;
+        each scene's rows depend on that scene alone: the same numbers)."""
+        k = self.num_drones
+        pos, yaw = self.pos, self.yaw
+        p_pos, p_vel, p_yaw = self.person.position, self.person.velocity, self.person.yaw
+        if scenes is not None:
+            pos, yaw = pos[scenes], yaw[scenes]
+            p_pos, p_vel, p_yaw = p_pos[scenes], p_vel[scenes], p_yaw[scenes]
+        n = pos.shape[0]
         if self.use_kernels:
             out = np.empty((n * k, self.obs_dim), dtype=np.float32)
-            kern.observe(self.pos, self.yaw, self.person.position, self.person.velocity,
-                         self.person.yaw, self.cfg.observation.include_velocity, out)
+            kern.observe(pos, yaw, p_pos, p_vel, p_yaw, self.cfg.observation.include_velocity,
+                         out)
             return out
-        own_pos = self.pos.reshape(-1, 3)
-        own_yaw = self.yaw.reshape(-1)
-        pp = np.repeat(self.person.position, k, axis=0)
-        pv = np.repeat(self.person.velocity, k, axis=0)
-        py = np.repeat(self.person.yaw, k)
+        own_pos = pos.reshape(-1, 3)
+        own_yaw = yaw.reshape(-1)
+        pp = np.repeat(p_pos, k, axis=0)
+        pv = np.repeat(p_vel, k, axis=0)
+        py = np.repeat(p_yaw, k)
         if k > 1:
-            nbr_pos = self.pos[:, self._nbr_idx].reshape(n * k, k - 1, 3)
-            nbr_yaw = self.yaw[:, self._nbr_idx].reshape(n * k, k - 1)
+            nbr_pos = pos[:, self._nbr_idx].reshape(n * k, k - 1, 3)
+            nbr_yaw = yaw[:, self._nbr_idx].reshape(n * k, k - 1)
         else:
             nbr_pos = nbr_yaw = None
         obs = build_observation(self.cfg.observation, own_pos, own_yaw, pp, pv, py,
@@ -570,7 +582,10 @@ class BatchedMocapEnv:
     def privileged(self) -> np.ndarray:
         """(A, priv_dim) float32 critic input; layout in :func:`privileged_fields`."""
         n, k = self.num_scenes, self.num_drones
-        joints = np.ascontiguousarray(self.person.joints())
+        # the joints of the last evaluation while the state has not moved since
+        joints = self._eval_joints
+        if joints is None:
+            joints = np.ascontiguousarray(self.person.joints())
         if self.use_kernels:
             out = np.empty((n * k, self.priv_dim), dtype=np.float32)
             kern.privileged(joints, self.pos, self.yaw, self.person.position,

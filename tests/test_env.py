@@ -332,3 +332,25 @@ def test_drones_never_leave_the_box(seed, variant):
         # horizontal speed is bounded by sqrt(2) x the per-axis limit in any frame
         vmax = math.sqrt(2.0) * cfg.action.max_vxy_m_s
         assert (np.hypot(env.vel[..., 0], env.vel[..., 1]) <= vmax + 1e-9).all()
+
+
+@pytest.mark.parametrize("use_kernels", [True, False])
+def test_reused_joints_and_reset_rows_equal_fresh_computation(use_kernels):
+    """privileged() reuses the joints of the step's evaluation and the auto-reset rows are
+    observed scene by scene: both equal a computation from scratch, bit for bit, also on
+    steps with terminations and truncations."""
+    cfg = make_config("2.3", num_drones=2, episode_s=1.0)  # 10 steps: truncations
+    env = BatchedMocapEnv(cfg, 24, 5, use_kernels=use_kernels)
+    rng = np.random.default_rng(5)
+    done_steps = 0
+    for _ in range(25):
+        a = rng.uniform(-1.0, 1.0, (env.num_agents, env.act_dim)) * cfg.action.high
+        obs, _, te, tr, info = env.step(a)
+        done_steps += int((te | tr).any())
+        np.testing.assert_array_equal(obs, env._observe())
+        if info["final_privileged"] is not None:
+            assert env._eval_joints is None  # the reset scenes moved: nothing stale reused
+        priv = env.privileged()
+        env._eval_joints = None  # force the joints from the person's state
+        np.testing.assert_array_equal(priv, env.privileged())
+    assert done_steps >= 2
