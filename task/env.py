@@ -189,6 +189,9 @@ class BatchedMocapEnv:
         self._noise = None  # mocap.SceneNoise arrays of the numpy path, made on first use
         self._err = None  # mocap.scene_errors output arrays, reused
         self._eval_joints = None  # the person's joints of the last _evaluate_state
+        # cos / sin of the drone yaws from kern.view, valid while the state has not moved
+        self._cs = np.empty((n, self.num_drones, 2))
+        self._cs_valid = False
         need = [t for t in cfg.rewards.names if t in MOCAP_TERMS]
         try:
             from aircap.task import mocap as _mocap
@@ -264,6 +267,7 @@ class BatchedMocapEnv:
             return
         cfg, k, rng = self.cfg, self.num_drones, self._rng_reset
         self._eval_joints = None
+        self._cs_valid = False
         self.person.reset(mask)
         # Drones on a circle around the person (reference: radius 8 m, altitude 8 m), spread
         # evenly with a random base angle and a little jitter so they do not start stacked.
@@ -289,6 +293,7 @@ class BatchedMocapEnv:
                 f"actions must have shape ({self.num_agents}, {self.act_dim}), got {a.shape}"
             )
         self._eval_joints = None  # the state moves on
+        self._cs_valid = False
         if self.use_kernels:
             self._advance_kernels(a)
         else:
@@ -412,7 +417,8 @@ class BatchedMocapEnv:
                       self._offset, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
                       float(cam.width_px), float(cam.height_px), self._cam_pos, self._r_wc,
                       self._d_px, self._fully, self._partly, self._horiz, self._pdist,
-                      self._d_h, self._d_3, not view_in_mocap)
+                      self._d_h, self._d_3, not view_in_mocap, self._cs)
+            self._cs_valid = True
             if view_in_mocap:
                 # before the terms below read them (the MoCap pass needs only the poses)
                 self._err = mo.scene_errors(
@@ -562,8 +568,12 @@ class BatchedMocapEnv:
         n = pos.shape[0]
         if self.use_kernels:
             out = np.empty((n * k, self.obs_dim), dtype=np.float32)
-            kern.observe(pos, yaw, p_pos, p_vel, p_yaw, self.cfg.observation.include_velocity,
-                         out)
+            if scenes is None and self._cs_valid:
+                kern.observe(pos, yaw, p_pos, p_vel, p_yaw,
+                             self.cfg.observation.include_velocity, out, self._cs)
+            else:
+                kern.observe(pos, yaw, p_pos, p_vel, p_yaw,
+                             self.cfg.observation.include_velocity, out)
             return out
         own_pos = pos.reshape(-1, 3)
         own_yaw = yaw.reshape(-1)
@@ -588,9 +598,12 @@ class BatchedMocapEnv:
             joints = np.ascontiguousarray(self.person.joints())
         if self.use_kernels:
             out = np.empty((n * k, self.priv_dim), dtype=np.float32)
-            kern.privileged(joints, self.pos, self.yaw, self.person.position,
-                            self.person.velocity, self.person.yaw, self.steps,
-                            float(self.episode_steps), out)
+            args = (joints, self.pos, self.yaw, self.person.position, self.person.velocity,
+                    self.person.yaw, self.steps, float(self.episode_steps), out)
+            if self._cs_valid:
+                kern.privileged(*args, self._cs)
+            else:
+                kern.privileged(*args)
             return out
         rel = joints[:, None, :, :] - self.pos[:, :, None, :]  # (N, K, 14, 3)
         rel_h = world_to_heading(rel, self.yaw[:, :, None]).reshape(n, k, -1)

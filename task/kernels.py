@@ -164,7 +164,8 @@ def integrate(pos, vel, yaw, yaw_rate, cmd, yaw_cmd, step_dt, substeps, vel_tau,
 
 @njit(cache=True)
 def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
-         cam_pos, r_wc, d_px, fully, partly, horiz, person_dist, d_h, d_3, project=True):
+         cam_pos, r_wc, d_px, fully, partly, horiz, person_dist, d_h, d_3, project=True,
+         cs=None):
     """Camera poses, projection of the joints, centering error, in-view flags, distances.
 
     joints (N, J, 3); pos (N, K, 3); yaw (N, K); person_pos (N, 3); r_bc (3, 3) camera ->
@@ -174,7 +175,9 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
     drone-joint 3-D distance, d_h / d_3 (N, K, K) horizontal / 3-D inter-drone distances.
     ``project=False`` skips the projection (d_px, fully, partly are not written): the
     environment does that when ``mocap.scene_errors`` projects the joints anyway and fills
-    them (the same formulas; tests/test_env_kernels.py).
+    them (the same formulas; tests/test_env_kernels.py). ``cs`` (N, K, 2), if given,
+    receives cos / sin of each yaw, for :func:`observe` and :func:`privileged` of the same
+    state (the same numbers, two libm calls per drone fewer in each).
     """
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
@@ -183,6 +186,9 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
         for k in range(k_n):
             c = math.cos(yaw[n, k])
             s = math.sin(yaw[n, k])
+            if cs is not None:
+                cs[n, k, 0] = c
+                cs[n, k, 1] = s
             # R_world_body = Rz(yaw) (level flight); R_world_cam = Rz r_bc.
             for col in range(3):
                 b0, b1, b2 = r_bc[0, col], r_bc[1, col], r_bc[2, col]
@@ -259,11 +265,12 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
 
 
 @njit(cache=True)
-def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out):
+def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out, cs=None):
     """Per-drone observation (A = N K rows) into out (A, D) float32, as build_observation.
 
     Teammates are ordered by horizontal distance, nearest first (stable: index order on
-    ties), as build_observation's stable argsort.
+    ties), as build_observation's stable argsort. ``cs``: cos / sin of ``yaw`` from
+    :func:`view` of the same state (else computed here).
     """
     n_s, k_n, _ = pos.shape
     order = np.empty(max(k_n - 1, 1), dtype=np.int64)
@@ -279,8 +286,12 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out)
             srel[k] = math.sin(rel)
         for k in range(k_n):
             a = n * k_n + k
-            c = math.cos(yaw[n, k])
-            s = math.sin(yaw[n, k])
+            if cs is None:
+                c = math.cos(yaw[n, k])
+                s = math.sin(yaw[n, k])
+            else:
+                c = cs[n, k, 0]
+                s = cs[n, k, 1]
             rx = person_pos[n, 0] - pos[n, k, 0]
             ry = person_pos[n, 1] - pos[n, k, 1]
             rz = person_pos[n, 2] - pos[n, k, 2]
@@ -354,8 +365,10 @@ def joint_errors_mean(est, valid, truth, weights, missing_m, d_j, d_w):
 
 
 @njit(cache=True)
-def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, episode_steps, out):
-    """The critic's privileged vector (A, P) float32; layout: ``env.privileged_fields``."""
+def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, episode_steps, out,
+               cs=None):
+    """The critic's privileged vector (A, P) float32; layout: ``env.privileged_fields``.
+    ``cs``: cos / sin of ``yaw`` from :func:`view` of the same state (else computed here)."""
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
     cy = np.empty(k_n)  # the scene's drone yaws' cos / sin, computed once per scene
@@ -365,8 +378,12 @@ def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, epis
         spy = math.sin(person_yaw[n])
         tf = steps[n] / episode_steps
         for k in range(k_n):
-            cy[k] = math.cos(yaw[n, k])
-            sy[k] = math.sin(yaw[n, k])
+            if cs is None:
+                cy[k] = math.cos(yaw[n, k])
+                sy[k] = math.sin(yaw[n, k])
+            else:
+                cy[k] = cs[n, k, 0]
+                sy[k] = cs[n, k, 1]
         for k in range(k_n):
             a = n * k_n + k
             c = cy[k]

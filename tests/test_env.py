@@ -336,9 +336,10 @@ def test_drones_never_leave_the_box(seed, variant):
 
 @pytest.mark.parametrize("use_kernels", [True, False])
 def test_reused_joints_and_reset_rows_equal_fresh_computation(use_kernels):
-    """privileged() reuses the joints of the step's evaluation and the auto-reset rows are
-    observed scene by scene: both equal a computation from scratch, bit for bit, also on
-    steps with terminations and truncations."""
+    """privileged() reuses the joints of the step's evaluation, observation and privileged
+    state the yaws' cos / sin of its view kernel, and the auto-reset rows are observed scene
+    by scene: all equal a computation from scratch, bit for bit, also on steps with
+    terminations and truncations."""
     cfg = make_config("2.3", num_drones=2, episode_s=1.0)  # 10 steps: truncations
     env = BatchedMocapEnv(cfg, 24, 5, use_kernels=use_kernels)
     rng = np.random.default_rng(5)
@@ -347,10 +348,12 @@ def test_reused_joints_and_reset_rows_equal_fresh_computation(use_kernels):
         a = rng.uniform(-1.0, 1.0, (env.num_agents, env.act_dim)) * cfg.action.high
         obs, _, te, tr, info = env.step(a)
         done_steps += int((te | tr).any())
-        np.testing.assert_array_equal(obs, env._observe())
         if info["final_privileged"] is not None:
-            assert env._eval_joints is None  # the reset scenes moved: nothing stale reused
+            # the reset scenes moved: nothing stale reused
+            assert env._eval_joints is None and not env._cs_valid
         priv = env.privileged()
-        env._eval_joints = None  # force the joints from the person's state
+        env._eval_joints = None  # force the joints and yaw cos / sin from the state
+        env._cs_valid = False
+        np.testing.assert_array_equal(obs, env._observe())
         np.testing.assert_array_equal(priv, env.privileged())
     assert done_steps >= 2

@@ -110,6 +110,26 @@ def test_view_matches_camera_model(cam):
     diff = pos[:, :, None] - pos[:, None]
     np.testing.assert_allclose(out["d_3"], np.linalg.norm(diff, axis=-1), atol=1e-12)
     np.testing.assert_allclose(out["d_h"], np.hypot(diff[..., 0], diff[..., 1]), atol=1e-12)
+    # the yaws' cos / sin handed on to observe and privileged: the same numbers as theirs
+    cs = np.full((n, k, 2), np.nan)
+    kern.view(joints, pos, yaw, person.position, np.ascontiguousarray(cam.r_body_cam),
+              np.array(cam.offset_flu_m), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
+              float(cam.width_px), float(cam.height_px), *out.values(), True, cs)
+    np.testing.assert_array_equal(cs, np.stack([np.cos(yaw), np.sin(yaw)], -1))
+    for vel in (True, False):
+        d = (6 if vel else 3) + 2 + 5 * (k - 1)
+        a, b = np.zeros((n * k, d), np.float32), np.zeros((n * k, d), np.float32)
+        kern.observe(pos, yaw, person.position, person.velocity, person.yaw, vel, a)
+        kern.observe(pos, yaw, person.position, person.velocity, person.yaw, vel, b, cs)
+        np.testing.assert_array_equal(a, b)
+    steps = np.arange(n, dtype=np.int64)
+    p_dim = 3 * joints.shape[1] + 5 * k + 6
+    a, b = np.zeros((n * k, p_dim), np.float32), np.zeros((n * k, p_dim), np.float32)
+    kern.privileged(joints, pos, yaw, person.position, person.velocity, person.yaw, steps,
+                    100.0, a)
+    kern.privileged(joints, pos, yaw, person.position, person.velocity, person.yaw, steps,
+                    100.0, b, cs)
+    np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("cam", [FIREFLY, TELLO], ids=["firefly", "tello"])
