@@ -189,9 +189,9 @@ class BatchedMocapEnv:
         self._noise = None  # mocap.SceneNoise arrays of the numpy path, made on first use
         self._err = None  # mocap.scene_errors output arrays, reused
         self._eval_joints = None  # the person's joints of the last _evaluate_state
-        # cos / sin of the drone yaws from kern.view, valid while the state has not moved
-        self._cs = np.empty((n, self.num_drones, 2))
-        self._cs_valid = False
+        # (cos, sin, yaw) of each drone's yaw from kern.view; the kernels use an entry only
+        # while the yaw is the same float (so writes to self.yaw from outside are safe)
+        self._cs = np.full((n, self.num_drones, 3), np.nan)
         need = [t for t in cfg.rewards.names if t in MOCAP_TERMS]
         try:
             from aircap.task import mocap as _mocap
@@ -267,7 +267,6 @@ class BatchedMocapEnv:
             return
         cfg, k, rng = self.cfg, self.num_drones, self._rng_reset
         self._eval_joints = None
-        self._cs_valid = False
         self.person.reset(mask)
         # Drones on a circle around the person (reference: radius 8 m, altitude 8 m), spread
         # evenly with a random base angle and a little jitter so they do not start stacked.
@@ -293,7 +292,6 @@ class BatchedMocapEnv:
                 f"actions must have shape ({self.num_agents}, {self.act_dim}), got {a.shape}"
             )
         self._eval_joints = None  # the state moves on
-        self._cs_valid = False
         if self.use_kernels:
             self._advance_kernels(a)
         else:
@@ -328,9 +326,9 @@ class BatchedMocapEnv:
         cfg, n, k = self.cfg, self.num_scenes, self.num_drones
         pos = self.pos.reshape(-1, 3)
         yaw = self.yaw.reshape(-1)
-        self.bad_actions += kern.commands(
-            a, yaw, pos, self.person.position, k, cfg.action.yaw_mode == "face_person",
-            cfg.face_person_gain, self._high_ext, self._cmd, self._yaw_cmd)
+        args = (a, yaw, pos, self.person.position, k, cfg.action.yaw_mode == "face_person",
+                cfg.face_person_gain, self._high_ext, self._cmd, self._yaw_cmd)
+        self.bad_actions += kern.commands(*args, self._cs.reshape(-1, 3))
         cmd = self._cmd
         if cfg.potential_field_in_env:
             c = cmd.reshape(n, k, 3) + rw.potential_field_velocity(
@@ -418,7 +416,6 @@ class BatchedMocapEnv:
                       float(cam.width_px), float(cam.height_px), self._cam_pos, self._r_wc,
                       self._d_px, self._fully, self._partly, self._horiz, self._pdist,
                       self._d_h, self._d_3, not view_in_mocap, self._cs)
-            self._cs_valid = True
             if view_in_mocap:
                 # before the terms below read them (the MoCap pass needs only the poses)
                 self._err = mo.scene_errors(
@@ -568,12 +565,9 @@ class BatchedMocapEnv:
         n = pos.shape[0]
         if self.use_kernels:
             out = np.empty((n * k, self.obs_dim), dtype=np.float32)
-            if scenes is None and self._cs_valid:
-                kern.observe(pos, yaw, p_pos, p_vel, p_yaw,
-                             self.cfg.observation.include_velocity, out, self._cs)
-            else:
-                kern.observe(pos, yaw, p_pos, p_vel, p_yaw,
-                             self.cfg.observation.include_velocity, out)
+            cs = self._cs if scenes is None else self._cs[scenes]
+            kern.observe(pos, yaw, p_pos, p_vel, p_yaw, self.cfg.observation.include_velocity,
+                         out, cs)
             return out
         own_pos = pos.reshape(-1, 3)
         own_yaw = yaw.reshape(-1)
@@ -600,10 +594,7 @@ class BatchedMocapEnv:
             out = np.empty((n * k, self.priv_dim), dtype=np.float32)
             args = (joints, self.pos, self.yaw, self.person.position, self.person.velocity,
                     self.person.yaw, self.steps, float(self.episode_steps), out)
-            if self._cs_valid:
-                kern.privileged(*args, self._cs)
-            else:
-                kern.privileged(*args)
+            kern.privileged(*args, self._cs)
             return out
         rel = joints[:, None, :, :] - self.pos[:, :, None, :]  # (N, K, 14, 3)
         rel_h = world_to_heading(rel, self.yaw[:, :, None]).reshape(n, k, -1)

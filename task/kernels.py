@@ -36,14 +36,23 @@ def _wrap(a):
     return (a + math.pi) % _TWO_PI - math.pi
 
 
+@njit(cache=True, inline="always")
+def _cs_hit(cached_yaw, y):
+    """Whether a cos/sin cache entry made for ``cached_yaw`` holds cos/sin of ``y``: the
+    same float bit for bit (== and the sign of zero: sin(-0.0) is -0.0)."""
+    return cached_yaw == y and math.copysign(1.0, cached_yaw) == math.copysign(1.0, y)
+
+
 @njit(cache=True)
-def commands(act, yaw, pos, person_pos, k, face_person, face_gain, high, cmd, yaw_cmd):
+def commands(act, yaw, pos, person_pos, k, face_person, face_gain, high, cmd, yaw_cmd,
+             cs=None):
     """Sanitise actions (A, D) in place, fill cmd (A, 3) world velocity and yaw_cmd (A,).
 
     Non-finite rows become zero (hover); element i is clipped to +-high[i]; high has D + 1
     entries, the last the yaw-rate limit. With ``face_person`` the yaw rate is face_gain x
     the bearing error to the person of scene a // k, clipped to that limit; otherwise it is
-    act[:, 3]. Returns the number of non-finite rows.
+    act[:, 3]. Returns the number of non-finite rows. ``cs`` (A, 3): the cos / sin cache
+    that :func:`view` fills (cos, sin, yaw), used for the rows whose yaw is the same.
     """
     a_n, d = act.shape
     bad = 0
@@ -62,8 +71,15 @@ def commands(act, yaw, pos, person_pos, k, face_person, face_gain, high, cmd, ya
                 act[a, i] = h
             elif act[a, i] < -h:
                 act[a, i] = -h
-        c = math.cos(yaw[a])
-        s = math.sin(yaw[a])
+        hit = False
+        if cs is not None:
+            hit = _cs_hit(cs[a, 2], yaw[a])
+        if hit:
+            c = cs[a, 0]
+            s = cs[a, 1]
+        else:
+            c = math.cos(yaw[a])
+            s = math.sin(yaw[a])
         vx = act[a, 0]
         vy = act[a, 1]
         cmd[a, 0] = c * vx - s * vy
@@ -175,9 +191,10 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
     drone-joint 3-D distance, d_h / d_3 (N, K, K) horizontal / 3-D inter-drone distances.
     ``project=False`` skips the projection (d_px, fully, partly are not written): the
     environment does that when ``mocap.scene_errors`` projects the joints anyway and fills
-    them (the same formulas; tests/test_env_kernels.py). ``cs`` (N, K, 2), if given,
-    receives cos / sin of each yaw, for :func:`observe` and :func:`privileged` of the same
-    state (the same numbers, two libm calls per drone fewer in each).
+    them (the same formulas; tests/test_env_kernels.py). ``cs`` (N, K, 3), if given,
+    receives (cos, sin, yaw) of each drone: a cache that :func:`commands`, :func:`observe`
+    and :func:`privileged` use wherever the yaw is still the same float (the same numbers,
+    two libm calls per drone fewer in each).
     """
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
@@ -189,6 +206,7 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
             if cs is not None:
                 cs[n, k, 0] = c
                 cs[n, k, 1] = s
+                cs[n, k, 2] = yaw[n, k]
             # R_world_body = Rz(yaw) (level flight); R_world_cam = Rz r_bc.
             for col in range(3):
                 b0, b1, b2 = r_bc[0, col], r_bc[1, col], r_bc[2, col]
@@ -269,8 +287,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
     """Per-drone observation (A = N K rows) into out (A, D) float32, as build_observation.
 
     Teammates are ordered by horizontal distance, nearest first (stable: index order on
-    ties), as build_observation's stable argsort. ``cs``: cos / sin of ``yaw`` from
-    :func:`view` of the same state (else computed here).
+    ties), as build_observation's stable argsort. ``cs``: :func:`view`'s cos / sin cache
+    (used where the yaw is the same float).
     """
     n_s, k_n, _ = pos.shape
     order = np.empty(max(k_n - 1, 1), dtype=np.int64)
@@ -286,12 +304,15 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
             srel[k] = math.sin(rel)
         for k in range(k_n):
             a = n * k_n + k
-            if cs is None:
-                c = math.cos(yaw[n, k])
-                s = math.sin(yaw[n, k])
-            else:
+            hit = False
+            if cs is not None:
+                hit = _cs_hit(cs[n, k, 2], yaw[n, k])
+            if hit:
                 c = cs[n, k, 0]
                 s = cs[n, k, 1]
+            else:
+                c = math.cos(yaw[n, k])
+                s = math.sin(yaw[n, k])
             rx = person_pos[n, 0] - pos[n, k, 0]
             ry = person_pos[n, 1] - pos[n, k, 1]
             rz = person_pos[n, 2] - pos[n, k, 2]
@@ -368,7 +389,7 @@ def joint_errors_mean(est, valid, truth, weights, missing_m, d_j, d_w):
 def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, episode_steps, out,
                cs=None):
     """The critic's privileged vector (A, P) float32; layout: ``env.privileged_fields``.
-    ``cs``: cos / sin of ``yaw`` from :func:`view` of the same state (else computed here)."""
+    ``cs``: :func:`view`'s cos / sin cache (used where the yaw is the same float)."""
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
     cy = np.empty(k_n)  # the scene's drone yaws' cos / sin, computed once per scene
@@ -378,12 +399,15 @@ def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, epis
         spy = math.sin(person_yaw[n])
         tf = steps[n] / episode_steps
         for k in range(k_n):
-            if cs is None:
-                cy[k] = math.cos(yaw[n, k])
-                sy[k] = math.sin(yaw[n, k])
-            else:
+            hit = False
+            if cs is not None:
+                hit = _cs_hit(cs[n, k, 2], yaw[n, k])
+            if hit:
                 cy[k] = cs[n, k, 0]
                 sy[k] = cs[n, k, 1]
+            else:
+                cy[k] = math.cos(yaw[n, k])
+                sy[k] = math.sin(yaw[n, k])
         for k in range(k_n):
             a = n * k_n + k
             c = cy[k]

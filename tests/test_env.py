@@ -349,11 +349,10 @@ def test_reused_joints_and_reset_rows_equal_fresh_computation(use_kernels):
         obs, _, te, tr, info = env.step(a)
         done_steps += int((te | tr).any())
         if info["final_privileged"] is not None:
-            # the reset scenes moved: nothing stale reused
-            assert env._eval_joints is None and not env._cs_valid
+            assert env._eval_joints is None  # the reset scenes moved: nothing stale reused
         priv = env.privileged()
         env._eval_joints = None  # force the joints and yaw cos / sin from the state
-        env._cs_valid = False
+        env._cs[:] = np.nan
         np.testing.assert_array_equal(obs, env._observe())
         np.testing.assert_array_equal(priv, env.privileged())
     assert done_steps >= 2

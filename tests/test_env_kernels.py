@@ -110,26 +110,44 @@ def test_view_matches_camera_model(cam):
     diff = pos[:, :, None] - pos[:, None]
     np.testing.assert_allclose(out["d_3"], np.linalg.norm(diff, axis=-1), atol=1e-12)
     np.testing.assert_allclose(out["d_h"], np.hypot(diff[..., 0], diff[..., 1]), atol=1e-12)
-    # the yaws' cos / sin handed on to observe and privileged: the same numbers as theirs
-    cs = np.full((n, k, 2), np.nan)
+    # view's (cos, sin, yaw) cache, used by commands, observe and privileged where the yaw
+    # is the same float: the same numbers as their own cos / sin, stale entries ignored
+    cs = np.full((n, k, 3), np.nan)
     kern.view(joints, pos, yaw, person.position, np.ascontiguousarray(cam.r_body_cam),
               np.array(cam.offset_flu_m), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
               float(cam.width_px), float(cam.height_px), *out.values(), True, cs)
-    np.testing.assert_array_equal(cs, np.stack([np.cos(yaw), np.sin(yaw)], -1))
-    for vel in (True, False):
-        d = (6 if vel else 3) + 2 + 5 * (k - 1)
-        a, b = np.zeros((n * k, d), np.float32), np.zeros((n * k, d), np.float32)
-        kern.observe(pos, yaw, person.position, person.velocity, person.yaw, vel, a)
-        kern.observe(pos, yaw, person.position, person.velocity, person.yaw, vel, b, cs)
+    np.testing.assert_array_equal(cs, np.stack([np.cos(yaw), np.sin(yaw), yaw], -1))
+    stale = cs.copy()
+    stale[::3, 0] = (0.3, 0.4, 0.0)  # an entry for another yaw ...
+    yaw[::3, 0] = np.nextafter(0.0, 1.0)  # ... next to this one
+    stale[1, 1] = (1.0, 0.0, 0.0)
+    yaw[1, 1] = -0.0  # sin(-0.0) is -0.0: == alone would take the +0.0 entry
+    for cache in (cs, stale):
+        for vel in (True, False):
+            d = (6 if vel else 3) + 2 + 5 * (k - 1)
+            a, b = np.zeros((n * k, d), np.float32), np.zeros((n * k, d), np.float32)
+            kern.observe(pos, yaw, person.position, person.velocity, person.yaw, vel, a)
+            kern.observe(pos, yaw, person.position, person.velocity, person.yaw, vel, b, cache)
+            np.testing.assert_array_equal(a, b)
+        steps = np.arange(n, dtype=np.int64)
+        p_dim = 3 * joints.shape[1] + 5 * k + 6
+        a, b = np.zeros((n * k, p_dim), np.float32), np.zeros((n * k, p_dim), np.float32)
+        kern.privileged(joints, pos, yaw, person.position, person.velocity, person.yaw, steps,
+                        100.0, a)
+        kern.privileged(joints, pos, yaw, person.position, person.velocity, person.yaw, steps,
+                        100.0, b, cache)
         np.testing.assert_array_equal(a, b)
-    steps = np.arange(n, dtype=np.int64)
-    p_dim = 3 * joints.shape[1] + 5 * k + 6
-    a, b = np.zeros((n * k, p_dim), np.float32), np.zeros((n * k, p_dim), np.float32)
-    kern.privileged(joints, pos, yaw, person.position, person.velocity, person.yaw, steps,
-                    100.0, a)
-    kern.privileged(joints, pos, yaw, person.position, person.velocity, person.yaw, steps,
-                    100.0, b, cs)
-    np.testing.assert_array_equal(a, b)
+        act = rng.uniform(-3, 3, (n * k, 4))
+        high = np.array([1.0, 1.0, 0.5, 1.2, 1.2])
+        res = []
+        for c in (None, cache.reshape(-1, 3)):
+            ac, cmd, ycmd = act.copy(), np.zeros((n * k, 3)), np.zeros(n * k)
+            args = (ac, yaw.reshape(-1), pos.reshape(-1, 3), person.position, k, False, 1.0,
+                    high, cmd, ycmd)
+            kern.commands(*args) if c is None else kern.commands(*args, c)
+            res.append(cmd)
+        np.testing.assert_array_equal(res[0], res[1])
+    assert np.signbit(np.sin(yaw[1, 1]))  # the -0.0 case was there
 
 
 @pytest.mark.parametrize("cam", [FIREFLY, TELLO], ids=["firefly", "tello"])
