@@ -69,8 +69,9 @@ def add_arguments(parser) -> None:
                    help="SITL: the person from FOLLOW_TARGET (mocap, default) or the cameras "
                         "(detector: SITL camera server + ArUco + cooperative tracker)")
     c.add_argument("--speed", type=float, default=None,
-                   help="SITL: simulated seconds per wall second of each run (default 8; 1 "
-                        "with --observe detector: the cameras render in real time)")
+                   help="SITL: simulated seconds per wall second of each run (default 8; 0.5 "
+                        "with --observe detector: rendering the cameras needs more than 2 "
+                        "cores at 1x, see docs/detectors.md)")
     c.add_argument("--dynamics", default="kinematic", choices=["kinematic", "jsbsim"],
                    help="SITL: vehicle physics (kinematic campaign world, or JSBSim)")
     c.add_argument("--port-base", type=int, default=30000,
@@ -178,7 +179,7 @@ def _sitl_campaign(methods, args) -> int:
     from aircap.evaluation.sitl_campaign import SitlSettings, run_sitl_campaign
 
     try:
-        speed = args.speed or (1.0 if args.observe == "detector" else 8.0)
+        speed = args.speed or (0.5 if args.observe == "detector" else 8.0)
         st = SitlSettings(observe=args.observe, dynamics=args.dynamics, speed=speed,
                           port_base=args.port_base, camera_rate_hz=args.camera_rate)
         fast = None

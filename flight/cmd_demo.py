@@ -36,13 +36,17 @@ FENCE_HALF_M = 25.0  # the built-in default fence: a 50 m x 50 m square about th
 def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--duration", type=float, default=120.0, help="simulated seconds (120)")
-    p.add_argument("--speed", type=float, default=2.0,
+    p.add_argument("--speed", type=float, default=None,
                    help="simulated seconds per wall second (default 2; MAVSDK re-sends "
                         "offboard setpoints at 20 Hz of wall time, so PX4's 2 Hz minimum "
-                        "caps the SITL path near 8x)")
+                        "caps the SITL path near 8x). SITL with --target detector: default "
+                        "0.5, because rendering two 2040 x 1086 cameras plus the world and "
+                        "two fly processes needs more than this machine's 2 cores at 1x "
+                        "(frames arrive late and the trackers lose the person)")
     p.add_argument("--inprocess", action="store_true",
                    help="fly kinematic vehicles in this process instead of the SITL")
-    p.add_argument("--timeout", type=float, default=170.0, help="wall-clock limit (s)")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="wall-clock limit (s; default max(170, 1.5 x duration / speed + 60))")
     p.add_argument("--policy", default="", help=f"ONNX policy (default {DEFAULT_POLICY})")
     p.add_argument("--fence", default="", help="fence file (default: built-in 50 m square)")
     p.add_argument("--out", default="demo_out", help="folder for logs and plots (demo_out)")
@@ -516,7 +520,19 @@ def _run_inprocess_detector(args) -> dict:
     return s
 
 
+def _defaults(args) -> None:
+    """Fill --speed and --timeout when not given (see add_arguments)."""
+    if args.speed is None:
+        sitl_detector = getattr(args, "target", "") == "detector" and not args.inprocess
+        args.speed = 0.5 if sitl_detector else 2.0
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise SystemExit(f"aircap demo: --speed must be > 0, got {args.speed!r}")
+    if args.timeout is None:
+        args.timeout = max(170.0, 1.5 * args.duration / args.speed + 60.0)
+
+
 def run(args) -> int:
+    _defaults(args)
     if args.inprocess and getattr(args, "target", "") == "detector":
         s = _run_inprocess_detector(args)
     else:
