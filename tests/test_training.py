@@ -210,3 +210,28 @@ def test_obs_column_map_matches_fields_by_name_across_layouts():
                      (8, 11), (9, 12)]
     # 1-drone -> 2-drone: the prefix, neighbour columns new
     assert ppo.obs_column_map(meta(1, True), meta(2, True)) == [(i, i) for i in range(8)]
+
+
+def test_bf16_only_where_the_cpu_has_it(tmp_path, monkeypatch):
+    assert isinstance(ppo.native_bf16(), bool)
+    used = []
+    real = torch.autocast
+
+    def spy(*a, **kw):
+        used.append(bool(kw.get("enabled", True)))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(ppo.torch, "autocast", spy)
+    for native, want in ((False, "float32"), (True, "bf16")):
+        used.clear()
+        monkeypatch.setattr(ppo, "native_bf16", lambda n=native: n)
+        res = ppo.train(small(tmp_path, f"n{native}", steps=16 * 32), make_toy_env)
+        summary = json.loads((res.run_dir / ppo.SUMMARY).read_text())
+        assert f"{want} matrix products" in summary["machine"]
+        assert used and all(u is native for u in used)
+    # --no-bf16 turns it off even where the CPU has it
+    used.clear()
+    res = ppo.train(small(tmp_path, "off", steps=16 * 32, bf16=False), make_toy_env)
+    assert "float32 matrix products" in json.loads((res.run_dir / ppo.SUMMARY).read_text())[
+        "machine"]
+    assert used and not any(used)

@@ -80,9 +80,11 @@ class TrainConfig:
     """initial log-std of the Gaussian in normalised action units (std 0.61: a std of 1
     would saturate most actions at the [-1, 1] limits)"""
     bf16: bool = True
-    """bfloat16 autocast for the PPO epochs' matrix products (about 4x faster on this
-    machine's AMX units; same toy learning curve to 3 decimals); weights, optimiser and the
-    export stay float32. Use --no-bf16 on CPUs without AMX / AVX512-BF16"""
+    """bfloat16 autocast for the matrix products (about 4x faster on AMX units; same toy
+    learning curve to 3 decimals) where the CPU has native bf16 (AMX / AVX512-BF16); on other
+    CPUs it is off whatever this says (emulated bf16 is 4-10x slower than float32, see
+    ppo.native_bf16); weights, optimiser and the export stay float32. --no-bf16 turns it off
+    everywhere (float32 results, comparable across machines)"""
     threads: int = 0
     """torch CPU threads (0 = the cores the load average leaves free, at least 1: two
     threads on a busy 2-core machine ran 10x slower than one)"""

@@ -43,6 +43,24 @@ CURVE_PNG = "learning_curve.png"
 SUMMARY = "summary.json"
 
 
+def native_bf16() -> bool:
+    """Whether this CPU does bfloat16 matrix products natively (AMX or AVX512-BF16).
+
+    Elsewhere torch emulates bf16 and autocast makes a PPO update 4-10x slower (measured on
+    an AVX2-only AMD EPYC: 40-70 s per update against 3-17 s in float32), so
+    ``TrainConfig.bf16`` only takes effect where this is true. oneDNN's own check is a
+    private torch op; /proc/cpuinfo's flags are the fallback.
+    """
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except Exception:  # noqa: BLE001 - private op missing in this torch build
+        try:
+            flags = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            return False
+        return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 def resolve_threads(threads: int) -> int:
     """``threads`` or, for 0, the cores the 1-minute load average leaves free (at least 1).
 
@@ -242,6 +260,7 @@ def train(cfg: TrainConfig, env_factory=make_env, argv: list[str] | None = None,
     return value ends training there (after a checkpoint), e.g. once a quality bar is met.
     """
     torch.set_num_threads(resolve_threads(cfg.threads))
+    use_bf16 = cfg.bf16 and native_bf16()  # emulated bf16 is slower than float32
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -369,7 +388,7 @@ def train(cfg: TrainConfig, env_factory=make_env, argv: list[str] | None = None,
             with torch.no_grad():
                 # bf16 here too: at 256+ rows the two forward passes are most of the
                 # rollout's own cost (2 ms of 3 per step in float32 on this machine).
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
                     mu = actor(o)
                     v = critic(p)
                 mu, v = mu.float(), v.float()
@@ -434,7 +453,7 @@ def train(cfg: TrainConfig, env_factory=make_env, argv: list[str] | None = None,
         t_learn = time.monotonic()
         # bf16 autocast: the GEMMs run on the CPU's bf16 units (AMX here: ~4x faster than
         # float32 on this machine); weights, Adam state and the exported policy stay float32.
-        amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)
+        amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16)
         # The rollout's log-probs came from the same bf16 arithmetic, so the first ratio is 1
         # up to kernel rounding.
         for _epoch in range(cfg.update_epochs):
@@ -543,7 +562,8 @@ def train(cfg: TrainConfig, env_factory=make_env, argv: list[str] | None = None,
         "variant": cfg.variant, "steps": global_step, "updates": update,
         "wall_s": round(wall, 1), "agent_steps_per_s": round(sps, 1),
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
-                   f"{os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}",
+                   f"{os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}, "
+                   f"{'bf16' if use_bf16 else 'float32'} matrix products",
         "command": " ".join(argv or sys.argv),
         "commands": (run_dir / "command.txt").read_text().splitlines(),
         "train_sha256": cfg.sha256(), "env_config_sha256": meta["env_config_sha256"],
