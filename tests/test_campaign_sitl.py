@@ -198,7 +198,7 @@ def test_sitl_campaign_on_local_ray_with_the_detector(tmp_path):
     out = tmp_path / "det"
     s = run_sitl_campaign(["orbit"], out, runs=1, duration_s=6.0, workers=1,
                           ray_address="local",
-                          settings=SitlSettings(observe="detector", speed=2.0, port_base=46500))
+                          settings=SitlSettings(observe="detector", speed=1.0, port_base=46500))
     assert s["meta"]["executor"].startswith("ray") and s["meta"]["sitl"]["observe"] == "detector"
     (r,) = s["results"]
     assert r["runs_ok"] == 1, r["failed_runs"]
