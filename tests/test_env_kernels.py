@@ -74,24 +74,37 @@ def test_observe_matches_build_observation(k, vel, seed):
     np.testing.assert_array_equal(out, _obs_ref(spec, pos, yaw, pp, pv, py))
 
 
-@pytest.mark.parametrize("cam", [FIREFLY, TELLO], ids=["firefly", "tello"])
-def test_view_matches_camera_model(cam):
-    rng = np.random.default_rng(1)
-    n, k = 40, 3
-    person = PersonBatch(PersonConfig(), n, np.random.default_rng(2))
-    for _ in range(70):
+def _scene_around_person(n, k, seed, person_seed, steps, rad_lo, z_lo, yaw_spread):
+    """n scenes of a walked person with k drones around it (range rad_lo..15 m, height
+    z_lo..9 m) roughly facing it (+-yaw_spread rad); returns (rng, person, joints, pos, yaw,
+    rad), rad the drawn horizontal ranges."""
+    rng = np.random.default_rng(seed)
+    person = PersonBatch(PersonConfig(), n, np.random.default_rng(person_seed))
+    for _ in range(steps):
         person.step(0.1)
     joints = np.ascontiguousarray(person.joints())
     ang = rng.uniform(-np.pi, np.pi, (n, k))
-    rad = rng.uniform(2, 15, (n, k))
+    rad = rng.uniform(rad_lo, 15, (n, k))
     pos = np.stack([person.position[:, None, 0] + rad * np.cos(ang),
                     person.position[:, None, 1] + rad * np.sin(ang),
-                    rng.uniform(1, 9, (n, k))], -1)
-    yaw = ang + np.pi + rng.uniform(-1.5, 1.5, (n, k))
-    out = dict(cam_pos=np.zeros((n, k, 3)), r_wc=np.zeros((n, k, 3, 3)), d_px=np.zeros((n, k)),
-               fully=np.zeros((n, k), bool), partly=np.zeros((n, k), bool),
-               horiz=np.zeros((n, k)), pdist=np.zeros(n), d_h=np.zeros((n, k, k)),
-               d_3=np.zeros((n, k, k)))
+                    rng.uniform(z_lo, 9, (n, k))], -1)
+    yaw = ang + np.pi + rng.uniform(-yaw_spread, yaw_spread, (n, k))
+    return rng, person, joints, pos, yaw, rad
+
+
+def _view_buffers(n, k, d_px):
+    """kern.view's output arrays, in its argument order (d_px pre-filled)."""
+    return dict(cam_pos=np.zeros((n, k, 3)), r_wc=np.zeros((n, k, 3, 3)),
+                d_px=np.full((n, k), d_px), fully=np.zeros((n, k), bool),
+                partly=np.zeros((n, k), bool), horiz=np.zeros((n, k)), pdist=np.zeros(n),
+                d_h=np.zeros((n, k, k)), d_3=np.zeros((n, k, k)))
+
+
+@pytest.mark.parametrize("cam", [FIREFLY, TELLO], ids=["firefly", "tello"])
+def test_view_matches_camera_model(cam):
+    n, k = 40, 3
+    rng, person, joints, pos, yaw, rad = _scene_around_person(n, k, 1, 2, 70, 2.0, 1.0, 1.5)
+    out = _view_buffers(n, k, d_px=0.0)
     kern.view(joints, pos, yaw, person.position, np.ascontiguousarray(cam.r_body_cam),
               np.array(cam.offset_flu_m), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
               float(cam.width_px), float(cam.height_px), *out.values())
@@ -154,22 +167,9 @@ def test_view_matches_camera_model(cam):
 def test_view_from_the_mocap_pass_matches_camera_model(cam):
     """kern.view(project=False) + mocap.scene_errors(view=...) (the environment's fused
     path) give the camera model's centering quantities, like kern.view alone."""
-    rng = np.random.default_rng(3)
     n, k = 60, 2
-    person = PersonBatch(PersonConfig(), n, np.random.default_rng(4))
-    for _ in range(50):
-        person.step(0.1)
-    joints = np.ascontiguousarray(person.joints())
-    ang = rng.uniform(-np.pi, np.pi, (n, k))
-    rad = rng.uniform(0.5, 15, (n, k))
-    pos = np.stack([person.position[:, None, 0] + rad * np.cos(ang),
-                    person.position[:, None, 1] + rad * np.sin(ang),
-                    rng.uniform(0.3, 9, (n, k))], -1)
-    yaw = ang + np.pi + rng.uniform(-2.0, 2.0, (n, k))
-    out = dict(cam_pos=np.zeros((n, k, 3)), r_wc=np.zeros((n, k, 3, 3)),
-               d_px=np.full((n, k), -1.0), fully=np.zeros((n, k), bool),
-               partly=np.zeros((n, k), bool), horiz=np.zeros((n, k)), pdist=np.zeros(n),
-               d_h=np.zeros((n, k, k)), d_3=np.zeros((n, k, k)))
+    rng, person, joints, pos, yaw, _ = _scene_around_person(n, k, 3, 4, 50, 0.5, 0.3, 2.0)
+    out = _view_buffers(n, k, d_px=-1.0)
     kern.view(joints, pos, yaw, person.position, np.ascontiguousarray(cam.r_body_cam),
               np.array(cam.offset_flu_m), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
               float(cam.width_px), float(cam.height_px), *out.values(), False)
