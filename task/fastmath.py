@@ -1,0 +1,142 @@
+"""Branch-free sin, cos and arcsin for numba loops that the compiler can vectorise.
+
+Why hand written: numba (without Intel's SVML, which this build does not have) lowers
+``math.sin`` / ``np.sin`` to a libm call per element, and LLVM cannot vectorise a loop
+that calls libm, so every trigonometric call in the environment's kernels costs a scalar
+call (~10-20 ns) and blocks SIMD for the whole loop. No library the project keeps offers
+an inlinable SIMD sin/cos for numba (numpy's SIMD ufuncs work on whole arrays, not inside
+a fused loop). The functions here are plain arithmetic and selects, ``inline="always"``,
+so a loop that calls them compiles to AVX2 code (4 doubles a lane group).
+
+Scheme (the classic Cody-Waite / Cephes one, coefficients derived here, see below):
+
+- ``sincos``: q = rint(|x| 2/pi); r = |x| - q pi/2 with pi/2 split in four parts, the
+  first three of 33 significant bits so that q x part is exact for q < 2^20 (no FMA
+  needed, so the result does not depend on whether the CPU has one); sin and cos of r in
+  [-pi/4, pi/4] from their Taylor series to r^17 / r^16 (the next terms are below 0.03 ulp
+  there); the quadrant q mod 4 swaps and negates them. The sign is applied last:
+  sin(-x) = -sin(x) and cos(-x) = cos(x) exactly, sin(+-0) = +-0, cos(0) = 1. Accurate to
+  ~1 ulp for |x| <= ``TRIG_MAX`` (tests/test_fastmath.py measures it); beyond, the reduced
+  argument loses bits: callers check ``in_trig_range`` and fall back to ``math.sin`` there
+  (outside the vectorised loop). NaN and +-inf give NaN.
+- ``arcsin``: |y| <= 1/2: y + y^3 R(y^2); above: pi/2 - 2 asin(sqrt((1 - |y|) / 2)) with
+  the same R, a degree-12 polynomial fitted on [0, 1/4] (Chebyshev fit in 200-bit
+  arithmetic with mpmath, coefficients rounded to double; fit error 2e-17). |y| > 1 or
+  NaN gives NaN.
+
+All functions are strict IEEE (no fastmath flags), so the numbers are the same on every
+machine and in every loop they are inlined into.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# pi/2 = _PIO2_1 + _PIO2_2 + _PIO2_3 + _PIO2_4 to 7e-49 (the leading 33, 33, 33 and 53
+# bits of pi/2; 0x1.921fb544p+0, 0x1.0b4611a6p-34, 0x1.3198a2ep-69, 0x1.b839a252049c1p-104)
+_PIO2_1 = 1.5707963267341256
+_PIO2_2 = 6.077100506303966e-11
+_PIO2_3 = 2.0222662487111665e-21
+_PIO2_4 = 8.4784276603689e-32
+_TWO_OVER_PI = 0.6366197723675814
+_PIO2_HI = 1.5707963267948966  # fl(pi / 2)
+_PIO2_LO = 6.123233995736766e-17  # pi / 2 - fl(pi / 2)
+
+# q x _PIO2_1 is exact while q < 2^20 (33 + 20 bits): the range of the reduction
+TRIG_MAX = 2.0**19 * math.pi
+
+# Taylor coefficients (-1)^k / (2k + 1)! and (-1)^k / (2k)!
+_S3, _S5, _S7, _S9 = -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0
+_S11, _S13, _S15, _S17 = (
+    -1.0 / 39916800.0,
+    1.0 / 6227020800.0,
+    -1.0 / 1307674368000.0,
+    1.0 / 355687428096000.0,
+)
+_C4, _C6, _C8, _C10 = 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0, -1.0 / 3628800.0
+_C12, _C14, _C16 = 1.0 / 479001600.0, -1.0 / 87178291200.0, 1.0 / 20922789888000.0
+
+# (asin(s) - s) / s^3 as a polynomial in z = s^2 on [0, 1/4], highest degree first
+_ASIN_R = (
+    0.028757851367421566,
+    -0.014851887071247204,
+    0.01740087944269402,
+    0.005457506718640358,
+    0.01032281435018578,
+    0.011479177415184906,
+    0.013971212973552933,
+    0.017352392720869973,
+    0.02237217294214989,
+    0.030381944138531247,
+    0.04464285714635543,
+    0.07499999999998433,
+    0.16666666666666669,
+)
+(_R12, _R11, _R10, _R9, _R8, _R7, _R6, _R5, _R4, _R3, _R2, _R1, _R0) = _ASIN_R
+
+
+@njit(cache=True, inline="always")
+def in_trig_range(x):
+    """Whether ``sincos(x)`` is accurate (|x| <= TRIG_MAX; False for NaN and inf, whose
+    result is NaN anyway)."""
+    return abs(x) <= TRIG_MAX
+
+
+@njit(cache=True, inline="always")
+def sincos(x):
+    """(sin x, cos x), ~1 ulp for |x| <= TRIG_MAX (module docstring)."""
+    ax = abs(x)
+    q = np.rint(ax * _TWO_OVER_PI)
+    r = ax - q * _PIO2_1
+    r = r - q * _PIO2_2
+    r = r - q * _PIO2_3
+    r = r - q * _PIO2_4
+    z = r * r
+    ps = _S9 + z * (_S11 + z * (_S13 + z * (_S15 + z * _S17)))
+    ps = r + r * z * (_S3 + z * (_S5 + z * (_S7 + z * ps)))
+    pc = _C10 + z * (_C12 + z * (_C14 + z * _C16))
+    pc = 1.0 - 0.5 * z + z * z * (_C4 + z * (_C6 + z * (_C8 + z * pc)))
+    # quadrant q mod 4 in floating point (exact for q < 2^52; no int conversion of NaN)
+    f = q * 0.25 - np.floor(q * 0.25)  # 0, 0.25, 0.5 or 0.75
+    odd = f == 0.25 or f == 0.75
+    s = pc if odd else ps
+    c = ps if odd else pc
+    s = -s if f >= 0.5 else s
+    c = -c if (f == 0.25 or f == 0.5) else c
+    # odd, sign last (a multiplication by +-1 is exact): sin(-x) = -sin(x), sin(-0) = -0
+    return s * math.copysign(1.0, x), c
+
+
+@njit(cache=True, inline="always")
+def sin(x):
+    """sin x (see sincos)."""
+    return sincos(x)[0]
+
+
+@njit(cache=True, inline="always")
+def cos(x):
+    """cos x (see sincos)."""
+    return sincos(x)[1]
+
+
+@njit(cache=True, inline="always")
+def _asin_r(z):
+    p = _R8 + z * (_R9 + z * (_R10 + z * (_R11 + z * _R12)))
+    p = _R4 + z * (_R5 + z * (_R6 + z * (_R7 + z * p)))
+    return _R0 + z * (_R1 + z * (_R2 + z * (_R3 + z * p)))
+
+
+@njit(cache=True, inline="always")
+def arcsin(y):
+    """arcsin y, ~1-2 ulp on [-1, 1]; NaN outside (module docstring)."""
+    ay = abs(y)
+    big = ay > 0.5
+    w = 0.5 * (1.0 - ay)  # exact for ay in [1/2, 1]
+    z = w if big else ay * ay
+    s = math.sqrt(w) if big else ay  # sqrt of a negative (|y| > 1) is NaN
+    p = s + s * z * _asin_r(z)
+    a = (_PIO2_HI - 2.0 * p) + _PIO2_LO if big else p
+    return a * math.copysign(1.0, y)  # odd, arcsin(-0) = -0

@@ -1,0 +1,142 @@
+"""aircap.task.fastmath: the vectorisable sin / cos / arcsin against numpy, in ulp."""
+
+import math
+import re
+
+import numpy as np
+import pytest
+from numba import njit
+
+from aircap.task import fastmath as fm
+
+
+@njit(cache=True)
+def _sincos_loop(x, s, c):
+    for i in range(x.shape[0]):
+        s[i], c[i] = fm.sincos(x[i])
+
+
+@njit(cache=True)
+def _arcsin_loop(y, out):
+    for i in range(y.shape[0]):
+        out[i] = fm.arcsin(y[i])
+
+
+@njit(cache=True)
+def _scalar(x):
+    return fm.sin(x), fm.cos(x), fm.arcsin(x), fm.in_trig_range(x)
+
+
+def _sincos(x):
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    s, c = np.empty_like(x), np.empty_like(x)
+    _sincos_loop(x, s, c)
+    return s, c
+
+
+def _arcsin(y):
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    out = np.empty_like(y)
+    _arcsin_loop(y, out)
+    return out
+
+
+def _ulps(a, ref):
+    """|a - ref| in units of ref's last place (the smallest subnormal at 0)."""
+    return np.abs(a - ref) / np.maximum(np.spacing(np.abs(ref)), 5e-324)
+
+
+def _trig_points():
+    rng = np.random.default_rng(0)
+    return np.concatenate(
+        [
+            np.linspace(-4 * np.pi, 4 * np.pi, 200_001),  # dense over the simulator's range
+            rng.uniform(-1e3, 1e3, 50_000),
+            rng.uniform(-fm.TRIG_MAX, fm.TRIG_MAX, 50_000),  # large arguments
+            np.arange(-2000, 2001) * (np.pi / 2),  # next to multiples of pi/2 (cancellation)
+            np.geomspace(1e-300, 1.0, 2000),  # tiny: sin x = x
+        ]
+    )
+
+
+def test_sincos_error_in_ulp():
+    x = _trig_points()
+    s, c = _sincos(x)
+    # numpy's own error is <= 1 ulp: 2 ulp of numpy is <= ~1.5 ulp of the exact value
+    assert _ulps(s, np.sin(x)).max() <= 2.0
+    assert _ulps(c, np.cos(x)).max() <= 2.0
+    small = np.abs(x) <= 4 * np.pi
+    assert _ulps(s[small], np.sin(x[small])).max() <= 1.0
+    assert _ulps(c[small], np.cos(x[small])).max() <= 1.0
+    # most results are numpy's to the bit
+    assert (s == np.sin(x)).mean() > 0.7 and (c == np.cos(x)).mean() > 0.7
+
+
+def test_sincos_exact_values_and_symmetry():
+    x = np.array([0.0, -0.0])
+    s, c = _sincos(x)
+    assert s[0] == 0.0 and not np.signbit(s[0]) and s[1] == 0.0 and np.signbit(s[1])
+    np.testing.assert_array_equal(c, 1.0)
+    x = np.random.default_rng(1).uniform(0, 100, 10_000)
+    s, c = _sincos(x)
+    sn, cn = _sincos(-x)
+    np.testing.assert_array_equal(sn, -s)  # odd, bit for bit
+    np.testing.assert_array_equal(cn, c)  # even, bit for bit
+    assert (np.abs(s) <= 1.0).all() and (np.abs(c) <= 1.0).all()
+    tiny = np.array([1e-300, 1e-20, 2e-9])
+    np.testing.assert_array_equal(_sincos(tiny)[0], tiny)  # sin x = x to the bit
+    np.testing.assert_array_equal(_sincos(tiny)[1], 1.0)
+
+
+def test_non_finite_gives_nan():
+    x = np.array([np.nan, np.inf, -np.inf])
+    s, c = _sincos(x)
+    assert np.isnan(s).all() and np.isnan(c).all()
+    assert np.isnan(_arcsin(np.array([np.nan, np.inf, -np.inf, 1.0 + 1e-15, -1.5]))).all()
+    assert not _scalar(np.nan)[3]
+    assert not _scalar(np.inf)[3] and _scalar(fm.TRIG_MAX)[3]
+    assert not _scalar(np.nextafter(fm.TRIG_MAX, np.inf))[3]
+
+
+def test_scalar_functions_equal_the_loop():
+    x = np.random.default_rng(2).uniform(-1, 1, 50)
+    s, c = _sincos(x)
+    a = _arcsin(x)
+    for i, v in enumerate(x):
+        si, ci, ai, _ = _scalar(v)
+        assert (si, ci, ai) == (s[i], c[i], a[i])
+
+
+def test_arcsin_error_in_ulp():
+    rng = np.random.default_rng(3)
+    y = np.concatenate(
+        [
+            np.linspace(-1, 1, 200_001),
+            rng.uniform(-1, 1, 50_000),
+            np.geomspace(1e-300, 1e-3, 1000),
+            [0.5, -0.5, 1.0, -1.0, 0.8],
+        ]
+    )
+    a = _arcsin(y)
+    assert _ulps(a, np.arcsin(y)).max() <= 2.0
+    assert (a == np.arcsin(y)).mean() > 0.7
+    np.testing.assert_array_equal(_arcsin(-y), -a)  # odd, bit for bit
+    z = _arcsin(np.array([0.0, -0.0, 1.0, -1.0]))
+    assert z[0] == 0.0 and not np.signbit(z[0]) and np.signbit(z[1])
+    assert z[2] == math.pi / 2 and z[3] == -math.pi / 2
+
+
+def test_loops_compile_to_simd():
+    """The point of the module: a loop over sincos / arcsin has no libm call left and
+    runs on 256-bit registers (where the CPU has AVX2, as numba targets the host)."""
+    import llvmlite.binding as ll
+
+    if "avx2" not in ll.get_host_cpu_features().flatten():
+        pytest.skip("no AVX2 on this CPU")
+    _sincos(np.zeros(8))
+    _arcsin(np.zeros(8))
+    for fn in (_sincos_loop, _arcsin_loop):
+        asm = fn.inspect_asm(fn.signatures[0])
+        assert re.search(r"vmulpd\s+[^\n]*%ymm", asm), fn.__name__
+        # numba calls libm through a loaded address: movabsq $sin, %reg; callq *%reg
+        assert not re.search(r"\$(sin|cos|asin|sincos)\b", asm), fn.__name__
