@@ -155,82 +155,131 @@ def skeleton_joints(position, yaw, phase, speed, height_m) -> np.ndarray:
     return out
 
 
-# Fast path for PersonBatch.joints: the same formulas as skeleton_joints in one numba loop
-# (numpy's temporaries cost ~2-5 ms per call at N = 4096; this is ~10x less).
-# tests/test_person.py checks it against skeleton_joints.
-try:
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a core dependency
-    njit = None
+# Fast path for PersonBatch.joints: the same formulas as skeleton_joints in one numba pass
+# (numpy's temporaries cost ~2-5 ms per call at N = 4096). The 8 sin/cos pairs and the
+# arcsin of a person are task.fastmath's branch-free ones, computed for a block of people
+# in a loop the compiler vectorises (libm's, called per element, cost ~4x more and block
+# SIMD); a second loop writes the joints. tests/test_person.py checks it against
+# skeleton_joints (to 1e-12 m: fastmath differs from libm by <= 2 ulp).
+from numba import njit  # noqa: E402 - a core dependency
+
+from aircap.task import fastmath as fm  # noqa: E402
+
+_SKEL_BLOCK = 256  # people per block: the block's 14 work rows stay in L1
+# rows of the work block
+(_W_SY, _W_CY, _W_STA, _W_CTA, _W_SAA, _W_CAA, _W_SKL, _W_CKL, _W_SKR, _W_CKR, _W_SEL,
+ _W_CEL, _W_SER, _W_CER) = range(14)
 
 
+@njit(cache=True, inline="always")
+def _put_joint(out, i, j, bx, by, bz, h, cy, sy, px, py, pz):
+    """Joint j of person i from its body-frame offset (units of H): scaled, yawed, moved."""
+    x = bx * h
+    y = by * h
+    out[i, j, 0] = cy * x - sy * y + px
+    out[i, j, 1] = sy * x + cy * y + py
+    out[i, j, 2] = bz * h + pz
+
+
+@njit(cache=True, inline="always")
+def _put_skeleton(out, i, h, cy, sy, px, py, pz, st_a, ct_a, sa_a, ca_a, skl, ckl, skr, ckr,
+                  sel, cel, ser, cer):
+    """The 14 joints of person i from the sin / cos of its limb angles (skeleton_joints'
+    names; l / r = left / right: theta - kappa of the legs, alpha + elbow of the arms)."""
+    _put_joint(out, i, 0, 0.0, 0.0, 0.0, h, cy, sy, px, py, pz)
+    _put_joint(out, i, 1, 0.0, 0.0, _HEAD_DZ, h, cy, sy, px, py, pz)
+    # theta and alpha change sign between the sides (sign x a x s is exact negation), and
+    # sin is odd, cos even, bit for bit (libm's and fastmath's): their sin / cos once per
+    # person, not per side
+    for side in range(2):
+        sign = 1.0 if side == 0 else -1.0
+        hy = sign * _HIP_DY
+        knee_x = _THIGH * (sign * st_a)
+        knee_z = _HIP_DZ - _THIGH * ct_a
+        sk = skl if side == 0 else skr
+        ck = ckl if side == 0 else ckr
+        _put_joint(out, i, 8 + side, 0.0, hy, _HIP_DZ, h, cy, sy, px, py, pz)
+        _put_joint(out, i, 10 + side, knee_x, hy, knee_z, h, cy, sy, px, py, pz)
+        _put_joint(out, i, 12 + side, knee_x + _SHANK * sk, hy, knee_z - _SHANK * ck, h, cy,
+                   sy, px, py, pz)
+        sh_y = sign * _SHOULDER_DY
+        el_x = _UPPER_ARM * (-sign * sa_a)
+        el_z = _SHOULDER_DZ - _UPPER_ARM * ca_a
+        se = sel if side == 0 else ser
+        ce = cel if side == 0 else cer
+        _put_joint(out, i, 2 + side, 0.0, sh_y, _SHOULDER_DZ, h, cy, sy, px, py, pz)
+        _put_joint(out, i, 4 + side, el_x, sh_y, el_z, h, cy, sy, px, py, pz)
+        _put_joint(out, i, 6 + side, el_x + _FOREARM * se, sh_y, el_z - _FOREARM * ce, h, cy,
+                   sy, px, py, pz)
+
+
+@njit(cache=True, inline="always")
+def _hip_sine(speed):
+    """sin(a_hip) of skeleton_joints at a walking speed (foot +-stride / 4)."""
+    sf = min(_STRIDE_AT_REF * math.sqrt(max(speed, 0.0) / _REF_SPEED), _MAX_STRIDE_FRAC)
+    return min(max(sf / (4.0 * _LEG), 0.0), 0.8)
+
+
+@njit(cache=True)
+def _skeleton_one_libm(position, yaw, phase, speed, height, out, i):
+    """Person i through libm (math.sin ...): the people whose phase or yaw is beyond
+    fastmath.TRIG_MAX (or not finite), where the fast reduction is not accurate."""
+    a_hip = math.asin(_hip_sine(speed[i]))
+    a_knee = _KNEE_GAIN * a_hip
+    a_arm = _ARM_GAIN * a_hip
+    elbow = _ELBOW_STAND + _ELBOW_GAIN * a_hip
+    s = math.sin(phase[i])
+    c = math.cos(phase[i])
+    t_a = a_hip * s
+    al_a = a_arm * s
+    kl = a_knee * (0.5 * (1.0 + c)) * (0.5 * (1.0 + c))
+    kr = a_knee * (0.5 * (1.0 - c)) * (0.5 * (1.0 - c))
+    _put_skeleton(out, i, height[i], math.cos(yaw[i]), math.sin(yaw[i]), position[i, 0],
+                  position[i, 1], position[i, 2], math.sin(t_a), math.cos(t_a),
+                  math.sin(al_a), math.cos(al_a), math.sin(t_a - kl), math.cos(t_a - kl),
+                  math.sin(-t_a - kr), math.cos(-t_a - kr), math.sin(-al_a + elbow),
+                  math.cos(-al_a + elbow), math.sin(al_a + elbow), math.cos(al_a + elbow))
+
+
+@njit(cache=True)
 def _skeleton_loop(position, yaw, phase, speed, height, out):
     m = position.shape[0]
-    for i in range(m):
-        h = height[i]
-        v = max(speed[i], 0.0)
-        sf = min(_STRIDE_AT_REF * np.sqrt(v / _REF_SPEED), _MAX_STRIDE_FRAC)
-        a_hip = np.arcsin(min(max(sf / (4.0 * _LEG), 0.0), 0.8))
-        a_knee = _KNEE_GAIN * a_hip
-        a_arm = _ARM_GAIN * a_hip
-        elbow = _ELBOW_STAND + _ELBOW_GAIN * a_hip
-        s = np.sin(phase[i])
-        c = np.cos(phase[i])
-        cy = np.cos(yaw[i])
-        sy = np.sin(yaw[i])
-        px, py, pz = position[i, 0], position[i, 1], position[i, 2]
-        for j in range(14):
-            out[i, j, 0] = 0.0
-            out[i, j, 1] = 0.0
-            out[i, j, 2] = 0.0
-        out[i, 1, 2] = _HEAD_DZ
-        # theta and alpha change sign between the sides (sign x a x s is exact negation), and
-        # libm's sin is odd, cos even, bit for bit: their sin/cos once per person, not per side
-        # (4 of 21 libm calls; tests/test_person.py checks equality with skeleton_joints).
-        t_a = a_hip * s
-        st_a = np.sin(t_a)
-        ct_a = np.cos(t_a)
-        al_a = a_arm * s
-        sa_a = np.sin(al_a)
-        ca_a = np.cos(al_a)
-        for side in range(2):
-            sign = 1.0 if side == 0 else -1.0
-            theta = sign * a_hip * s
-            swing = 0.5 * (1.0 + sign * c)
-            kappa = a_knee * swing * swing
-            hy = sign * _HIP_DY
-            knee_x = _THIGH * (sign * st_a)
-            knee_z = _HIP_DZ - _THIGH * ct_a
-            out[i, 8 + side, 1] = hy
-            out[i, 8 + side, 2] = _HIP_DZ
-            out[i, 10 + side, 0] = knee_x
-            out[i, 10 + side, 1] = hy
-            out[i, 10 + side, 2] = knee_z
-            out[i, 12 + side, 0] = knee_x + _SHANK * np.sin(theta - kappa)
-            out[i, 12 + side, 1] = hy
-            out[i, 12 + side, 2] = knee_z - _SHANK * np.cos(theta - kappa)
-            alpha = -sign * a_arm * s
-            sh_y = sign * _SHOULDER_DY
-            el_x = _UPPER_ARM * (-sign * sa_a)
-            el_z = _SHOULDER_DZ - _UPPER_ARM * ca_a
-            out[i, 2 + side, 1] = sh_y
-            out[i, 2 + side, 2] = _SHOULDER_DZ
-            out[i, 4 + side, 0] = el_x
-            out[i, 4 + side, 1] = sh_y
-            out[i, 4 + side, 2] = el_z
-            out[i, 6 + side, 0] = el_x + _FOREARM * np.sin(alpha + elbow)
-            out[i, 6 + side, 1] = sh_y
-            out[i, 6 + side, 2] = el_z - _FOREARM * np.cos(alpha + elbow)
-        for j in range(14):
-            bx = out[i, j, 0] * h
-            by = out[i, j, 1] * h
-            out[i, j, 0] = cy * bx - sy * by + px
-            out[i, j, 1] = sy * bx + cy * by + py
-            out[i, j, 2] = out[i, j, 2] * h + pz
+    w = np.empty((14, _SKEL_BLOCK))
+    for i0 in range(0, m, _SKEL_BLOCK):
+        nb = min(_SKEL_BLOCK, m - i0)
+        # 1. the limb angles' sin / cos, person by person: no branch, no call (vectorised)
+        for t in range(nb):
+            i = i0 + t
+            a_hip = fm.arcsin(_hip_sine(speed[i]))
+            a_knee = _KNEE_GAIN * a_hip
+            a_arm = _ARM_GAIN * a_hip
+            elbow = _ELBOW_STAND + _ELBOW_GAIN * a_hip
+            s, c = fm.sincos(phase[i])
+            w[_W_SY, t], w[_W_CY, t] = fm.sincos(yaw[i])
+            t_a = a_hip * s  # theta of the left leg; -t_a of the right
+            al_a = a_arm * s  # -alpha of the left arm; alpha of the right
+            w[_W_STA, t], w[_W_CTA, t] = fm.sincos(t_a)
+            w[_W_SAA, t], w[_W_CAA, t] = fm.sincos(al_a)
+            sw = 0.5 * (1.0 + c)  # the swing of the left leg; the right's is 0.5 (1 - c)
+            w[_W_SKL, t], w[_W_CKL, t] = fm.sincos(t_a - a_knee * sw * sw)
+            sw = 0.5 * (1.0 - c)
+            w[_W_SKR, t], w[_W_CKR, t] = fm.sincos(-t_a - a_knee * sw * sw)
+            w[_W_SEL, t], w[_W_CEL, t] = fm.sincos(-al_a + elbow)
+            w[_W_SER, t], w[_W_CER, t] = fm.sincos(al_a + elbow)
+        # 2. the joints (the other angles are bounded by those two: |a_hip| <= 0.93)
+        for t in range(nb):
+            i = i0 + t
+            if not (fm.in_trig_range(phase[i]) and fm.in_trig_range(yaw[i])):
+                _skeleton_one_libm(position, yaw, phase, speed, height, out, i)
+                continue
+            _put_skeleton(out, i, height[i], w[_W_CY, t], w[_W_SY, t], position[i, 0],
+                          position[i, 1], position[i, 2], w[_W_STA, t], w[_W_CTA, t],
+                          w[_W_SAA, t], w[_W_CAA, t], w[_W_SKL, t], w[_W_CKL, t],
+                          w[_W_SKR, t], w[_W_CKR, t], w[_W_SEL, t], w[_W_CEL, t],
+                          w[_W_SER, t], w[_W_CER, t])
 
 
-_skeleton_kernel = (njit(cache=True, fastmath=False)(_skeleton_loop) if njit is not None
-                    else _skeleton_loop)
+_skeleton_kernel = _skeleton_loop
 
 
 def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_left, time_s,
@@ -295,7 +344,7 @@ def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_le
     return n_reached
 
 
-_step_kernel = njit(cache=True)(_step_loop) if njit is not None else _step_loop
+_step_kernel = njit(cache=True)(_step_loop)
 
 
 def skeleton_joints_fast(position, yaw, phase, speed, height_m) -> np.ndarray:

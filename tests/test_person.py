@@ -112,9 +112,27 @@ def test_fast_skeleton_matches_reference(seed, m):
     pos = r.normal(0, 5, (m, 3))
     yaw, ph = r.uniform(-7, 7, m), r.uniform(-7, 7, m)
     sp, h = r.uniform(-1, 5, m), r.uniform(0.5, 2.5, m)
-    # bit for bit: the kernel shares sin/cos between the sides only where libm's sin is odd
-    np.testing.assert_array_equal(skeleton_joints_fast(pos, yaw, ph, sp, h),
-                                  skeleton_joints(pos, yaw, ph, sp, h))
+    sp[::3] = 0.0  # standing: the gait angles are 0
+    # task.fastmath's sin / cos / arcsin are within 2 ulp of numpy's: joints of a few metres
+    # agree to ~1e-15 m
+    np.testing.assert_allclose(skeleton_joints_fast(pos, yaw, ph, sp, h),
+                               skeleton_joints(pos, yaw, ph, sp, h), rtol=1e-12, atol=1e-12)
+
+
+def test_fast_skeleton_beyond_the_fast_range():
+    """A phase or yaw beyond fastmath.TRIG_MAX goes through libm (numpy's numbers); NaN
+    gives NaN joints, as the reference."""
+    m = 6
+    pos = np.tile([1.0, 2.0, 0.9], (m, 1))
+    yaw = np.array([1e9, 0.3, -3e7, 0.1, np.nan, 0.2])
+    ph = np.array([0.5, 4e12, 1.0, np.inf, 0.4, 1.2])
+    sp, h = np.full(m, 1.6), np.full(m, 1.75)
+    fast = skeleton_joints_fast(pos, yaw, ph, sp, h)
+    with np.errstate(invalid="ignore"):
+        ref = skeleton_joints(pos, yaw, ph, sp, h)
+    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)  # NaN where ref is NaN
+    assert np.isnan(fast[3]).any() and np.isnan(fast[4]).any()
+    assert np.isfinite(fast[[0, 1, 2, 5]]).all()
 
 
 def test_batch_joints_match_pure_function():
