@@ -28,7 +28,43 @@ import math
 import numpy as np
 from numba import njit
 
+from aircap.task import fastmath as fm
+
 _TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, inline="always")
+def _sincos1(y):
+    """(sin y, cos y) of one angle: fastmath's in its range, libm's beyond (the same
+    numbers as _sincos_columns gives, so that view's cos / sin cache stays exact)."""
+    if fm.in_trig_range(y):
+        return fm.sincos(y)
+    return math.sin(y), math.cos(y)
+
+
+@njit(cache=True)
+def _sincos_columns(ang, base=None):
+    """cos and sin (K, N) of ang (N, K), or of base[n] - ang[n, k] with ``base`` (N,),
+    through fastmath, drone column by drone column: the inner loop over scenes has no libm
+    call, so it is vectorised (~5x faster per element). Angles beyond fastmath's range
+    then go through libm (_sincos1's numbers)."""
+    n_s, k_n = ang.shape
+    c = np.empty((k_n, n_s))
+    s = np.empty((k_n, n_s))
+    a = np.empty((k_n, n_s))
+    for k in range(k_n):
+        if base is None:
+            for n in range(n_s):
+                a[k, n] = ang[n, k]
+        else:
+            for n in range(n_s):
+                a[k, n] = base[n] - ang[n, k]
+        for n in range(n_s):
+            s[k, n], c[k, n] = fm.sincos(a[k, n])
+        for n in range(n_s):
+            if not fm.in_trig_range(a[k, n]):
+                s[k, n], c[k, n] = math.sin(a[k, n]), math.cos(a[k, n])
+    return c, s
 
 
 @njit(cache=True)
@@ -78,8 +114,7 @@ def commands(act, yaw, pos, person_pos, k, face_person, face_gain, high, cmd, ya
             c = cs[a, 0]
             s = cs[a, 1]
         else:
-            c = math.cos(yaw[a])
-            s = math.sin(yaw[a])
+            s, c = _sincos1(yaw[a])
         vx = act[a, 0]
         vy = act[a, 1]
         cmd[a, 0] = c * vx - s * vy
@@ -198,11 +233,12 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
     """
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
+    cos_y, sin_y = _sincos_columns(yaw)
     for n in range(n_s):
         pd = np.inf
         for k in range(k_n):
-            c = math.cos(yaw[n, k])
-            s = math.sin(yaw[n, k])
+            c = cos_y[k, n]
+            s = sin_y[k, n]
             if cs is not None:
                 cs[n, k, 0] = c
                 cs[n, k, 1] = s
@@ -293,15 +329,10 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
     n_s, k_n, _ = pos.shape
     order = np.empty(max(k_n - 1, 1), dtype=np.int64)
     dist = np.empty(max(k_n - 1, 1))
-    # cos / sin of the person's yaw relative to each drone's, once per drone (each is also
-    # a teammate's entry of the others: the same numbers)
-    crel = np.empty(k_n)
-    srel = np.empty(k_n)
+    # cos / sin (K, N) of the person's yaw relative to each drone's, once per drone (each
+    # is also a teammate's entry of the others: the same numbers), in a vectorised pass
+    crel, srel = _sincos_columns(yaw, person_yaw)
     for n in range(n_s):
-        for k in range(k_n):
-            rel = person_yaw[n] - yaw[n, k]
-            crel[k] = math.cos(rel)
-            srel[k] = math.sin(rel)
         for k in range(k_n):
             a = n * k_n + k
             hit = False
@@ -311,8 +342,7 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
                 c = cs[n, k, 0]
                 s = cs[n, k, 1]
             else:
-                c = math.cos(yaw[n, k])
-                s = math.sin(yaw[n, k])
+                s, c = _sincos1(yaw[n, k])
             rx = person_pos[n, 0] - pos[n, k, 0]
             ry = person_pos[n, 1] - pos[n, k, 1]
             rz = person_pos[n, 2] - pos[n, k, 2]
@@ -326,8 +356,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
                 out[a, 4] = -s * vx + c * vy
                 out[a, 5] = person_vel[n, 2]
                 col = 6
-            out[a, col] = crel[k]
-            out[a, col + 1] = srel[k]
+            out[a, col] = crel[k, n]
+            out[a, col + 1] = srel[k, n]
             col += 2
             # Teammates in index order, then a stable insertion sort by horizontal distance.
             m = 0
@@ -351,8 +381,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
                 out[a, col] = c * dx + s * dy
                 out[a, col + 1] = -s * dx + c * dy
                 out[a, col + 2] = pos[n, j, 2] - pos[n, k, 2]
-                out[a, col + 3] = crel[j]
-                out[a, col + 4] = srel[j]
+                out[a, col + 3] = crel[j, n]
+                out[a, col + 4] = srel[j, n]
                 col += 5
 
 
@@ -395,8 +425,7 @@ def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, epis
     cy = np.empty(k_n)  # the scene's drone yaws' cos / sin, computed once per scene
     sy = np.empty(k_n)
     for n in range(n_s):
-        cpy = math.cos(person_yaw[n])
-        spy = math.sin(person_yaw[n])
+        spy, cpy = _sincos1(person_yaw[n])
         tf = steps[n] / episode_steps
         for k in range(k_n):
             hit = False
@@ -406,8 +435,7 @@ def privileged(joints, pos, yaw, person_pos, person_vel, person_yaw, steps, epis
                 cy[k] = cs[n, k, 0]
                 sy[k] = cs[n, k, 1]
             else:
-                cy[k] = math.cos(yaw[n, k])
-                sy[k] = math.sin(yaw[n, k])
+                sy[k], cy[k] = _sincos1(yaw[n, k])
         for k in range(k_n):
             a = n * k_n + k
             c = cy[k]

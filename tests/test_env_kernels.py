@@ -71,7 +71,11 @@ def test_observe_matches_build_observation(k, vel, seed):
     spec = ObservationSpec(num_drones=k, include_velocity=vel)
     out = np.empty((n * k, spec.dim), np.float32)
     kern.observe(pos, yaw, pp, pv, py, vel, out)
-    np.testing.assert_array_equal(out, _obs_ref(spec, pos, yaw, pp, pv, py))
+    # the kernel's cos / sin (task.fastmath) are within 2 ulp of numpy's in float64: after
+    # the rounding to float32, at most 1 float32 ulp apart (and almost always equal)
+    ref = _obs_ref(spec, pos, yaw, pp, pv, py)
+    np.testing.assert_array_max_ulp(out, ref, maxulp=1)
+    assert (out == ref).mean() > 0.99
 
 
 def _scene_around_person(n, k, seed, person_seed, steps, rad_lo, z_lo, yaw_spread):
@@ -129,7 +133,9 @@ def test_view_matches_camera_model(cam):
     kern.view(joints, pos, yaw, person.position, np.ascontiguousarray(cam.r_body_cam),
               np.array(cam.offset_flu_m), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
               float(cam.width_px), float(cam.height_px), *out.values(), True, cs)
-    np.testing.assert_array_equal(cs, np.stack([np.cos(yaw), np.sin(yaw), yaw], -1))
+    # (task.fastmath's cos / sin: within 2 ulp of numpy's)
+    np.testing.assert_array_max_ulp(cs, np.stack([np.cos(yaw), np.sin(yaw), yaw], -1), 2)
+    assert np.array_equal(cs[..., 2], yaw)
     stale = cs.copy()
     stale[::3, 0] = (0.3, 0.4, 0.0)  # an entry for another yaw ...
     yaw[::3, 0] = np.nextafter(0.0, 1.0)  # ... next to this one
