@@ -131,86 +131,85 @@ def commands(act, yaw, pos, person_pos, k, face_person, face_gain, high, cmd, ya
     return bad
 
 
-@njit(cache=True, inline="always")
-def _substep(px, py, pz, vx, vy, vz, y, yr, cx, cy, cz, cyr, dt, inv_vel_tau, amax_xy,
-             amax_xy2, amax_z, inv_yaw_tau, amax_yaw):
-    """One substep of ``dynamics.substep`` for one drone (see integrate)."""
-    ax = (cx - vx) * inv_vel_tau
-    ay = (cy - vy) * inv_vel_tau
-    az = (cz - vz) * inv_vel_tau
-    ah2 = ax * ax + ay * ay
-    if ah2 > amax_xy2:
-        sc = amax_xy / math.sqrt(ah2)
-        ax *= sc
-        ay *= sc
-    az = min(max(az, -amax_z), amax_z)
-    vx += ax * dt
-    vy += ay * dt
-    vz += az * dt
-    px += vx * dt
-    py += vy * dt
-    pz += vz * dt
-    ya = min(max((cyr - yr) * inv_yaw_tau, -amax_yaw), amax_yaw)
-    yr += ya * dt
-    y += yr * dt
-    # Wrap to [-pi, pi): the reference's (y + pi) % 2 pi - pi, without the division in the
-    # common case (equal to rounding; tested).
-    if y >= math.pi or y < -math.pi:
-        y = (y + math.pi) % _TWO_PI - math.pi
-    return px, py, pz, vx, vy, vz, y, yr
+_INT_BLOCK = 256  # drones per block of integrate: their 12 state / command rows stay in L1
 
 
-@njit(cache=True, inline="always")
-def _store_boxed(pos, vel, yaw, yaw_rate, a, st, box_lo, box_hi):
-    """Write drone a's state st, position clamped to the box, velocity into a wall zeroed."""
-    for i in range(3):
-        x = st[i]
-        v = st[3 + i]
-        if x < box_lo[i]:
-            x = box_lo[i]
-            if v < 0.0:
-                v = 0.0
-        elif x > box_hi[i]:
-            x = box_hi[i]
-            if v > 0.0:
-                v = 0.0
-        pos[a, i] = x
-        vel[a, i] = v
-    yaw[a] = st[6]
-    yaw_rate[a] = st[7]
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # no ZeroDivisionError check: it blocks SIMD
 def integrate(pos, vel, yaw, yaw_rate, cmd, yaw_cmd, step_dt, substeps, vel_tau, amax_xy,
               amax_z, yaw_tau, amax_yaw, box_lo, box_hi):
-    """``dynamics.step`` (semi-implicit Euler, same formulas) then the box, in place."""
+    """``dynamics.step`` (semi-implicit Euler, same formulas) then the box, in place.
+
+    The substeps of one drone are a chain of dependent operations (latency bound), so the
+    drones go through them side by side: a block of drones is copied into rows (one per
+    state variable), each substep is one branch-free pass over the block that the compiler
+    vectorises (4 drones a register), then the block is stored through the box. Equal to
+    the reference to rounding (tested to 1e-12): divisions by the time constants are
+    multiplications by their inverses; the acceleration limit scales by amax / sqrt(a^2)
+    only where it acts (1 elsewhere, exactly); the yaw wraps only when it leaves
+    [-pi, pi), by y + pi - 2 pi floor((y + pi) / 2 pi) - pi instead of the % (which calls
+    libm's fmod).
+    """
     dt = step_dt / substeps
-    # The substeps of one drone form a chain of dependent operations, so their latency is
-    # the cost: divisions by the time constants are multiplications by their inverses,
-    # and the acceleration limit takes a square root only when it acts (both equal to
-    # the reference to rounding; tested to 1e-12). Two drones go through the substeps
-    # side by side, so that the core overlaps their independent chains (~2x faster; the
-    # same operations per drone, the same numbers).
     ivt = 1.0 / vel_tau
     iyt = 1.0 / yaw_tau
     a2 = amax_xy * amax_xy
+    inv_2pi = 1.0 / _TWO_PI
     n_a = pos.shape[0]
-    for a in range(0, n_a, 2):
-        b = a + 1 if a + 1 < n_a else a  # an odd last drone is integrated twice, stored once
-        s0 = (pos[a, 0], pos[a, 1], pos[a, 2], vel[a, 0], vel[a, 1], vel[a, 2], yaw[a],
-              yaw_rate[a])
-        s1 = (pos[b, 0], pos[b, 1], pos[b, 2], vel[b, 0], vel[b, 1], vel[b, 2], yaw[b],
-              yaw_rate[b])
+    w = np.empty((12, _INT_BLOCK))
+    px, py, pz, vx, vy, vz = w[0], w[1], w[2], w[3], w[4], w[5]
+    y, yr, cx, cy, cz, cyr = w[6], w[7], w[8], w[9], w[10], w[11]
+    for a0 in range(0, n_a, _INT_BLOCK):
+        nb = min(_INT_BLOCK, n_a - a0)
+        for t in range(nb):
+            a = a0 + t
+            px[t], py[t], pz[t] = pos[a, 0], pos[a, 1], pos[a, 2]
+            vx[t], vy[t], vz[t] = vel[a, 0], vel[a, 1], vel[a, 2]
+            y[t], yr[t] = yaw[a], yaw_rate[a]
+            cx[t], cy[t], cz[t], cyr[t] = cmd[a, 0], cmd[a, 1], cmd[a, 2], yaw_cmd[a]
         for _ in range(substeps):
-            s0 = _substep(s0[0], s0[1], s0[2], s0[3], s0[4], s0[5], s0[6], s0[7], cmd[a, 0],
-                          cmd[a, 1], cmd[a, 2], yaw_cmd[a], dt, ivt, amax_xy, a2, amax_z, iyt,
-                          amax_yaw)
-            s1 = _substep(s1[0], s1[1], s1[2], s1[3], s1[4], s1[5], s1[6], s1[7], cmd[b, 0],
-                          cmd[b, 1], cmd[b, 2], yaw_cmd[b], dt, ivt, amax_xy, a2, amax_z, iyt,
-                          amax_yaw)
-        _store_boxed(pos, vel, yaw, yaw_rate, a, s0, box_lo, box_hi)
-        if b != a:
-            _store_boxed(pos, vel, yaw, yaw_rate, b, s1, box_lo, box_hi)
+            for t in range(nb):  # vectorised: selects, no calls
+                ax = (cx[t] - vx[t]) * ivt
+                ay = (cy[t] - vy[t]) * ivt
+                az = (cz[t] - vz[t]) * ivt
+                ah2 = ax * ax + ay * ay
+                sc = amax_xy / math.sqrt(ah2) if ah2 > a2 else 1.0
+                ax *= sc
+                ay *= sc
+                az = min(max(az, -amax_z), amax_z)
+                vxt = vx[t] + ax * dt
+                vyt = vy[t] + ay * dt
+                vzt = vz[t] + az * dt
+                vx[t], vy[t], vz[t] = vxt, vyt, vzt
+                px[t] += vxt * dt
+                py[t] += vyt * dt
+                pz[t] += vzt * dt
+                ya = min(max((cyr[t] - yr[t]) * iyt, -amax_yaw), amax_yaw)
+                yrt = yr[t] + ya * dt
+                yr[t] = yrt
+                yt = y[t] + yrt * dt
+                u = yt + math.pi
+                wrapped = u - _TWO_PI * np.floor(u * inv_2pi) - math.pi
+                wrapped = wrapped - _TWO_PI if wrapped >= math.pi else wrapped
+                wrapped = wrapped + _TWO_PI if wrapped < -math.pi else wrapped
+                y[t] = wrapped if (yt >= math.pi or yt < -math.pi) else yt
+        for t in range(nb):
+            a = a0 + t
+            _store_boxed(pos, vel, a, 0, px[t], vx[t], box_lo, box_hi)
+            _store_boxed(pos, vel, a, 1, py[t], vy[t], box_lo, box_hi)
+            _store_boxed(pos, vel, a, 2, pz[t], vz[t], box_lo, box_hi)
+            yaw[a] = y[t]
+            yaw_rate[a] = yr[t]
+
+
+@njit(cache=True, inline="always")
+def _store_boxed(pos, vel, a, i, x, v, box_lo, box_hi):
+    """Axis i of drone a: position clamped to the box, velocity into a wall zeroed."""
+    lo = box_lo[i]
+    hi = box_hi[i]
+    v = max(v, 0.0) if x < lo else v
+    v = min(v, 0.0) if x > hi else v
+    pos[a, i] = min(max(x, lo), hi)
+    vel[a, i] = v
 
 
 @njit(cache=True)

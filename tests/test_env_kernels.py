@@ -19,12 +19,15 @@ from aircap.task.variants import VARIANTS, make_config
 
 def test_integrate_matches_reference_dynamics():
     rng = np.random.default_rng(0)
-    b = 301  # odd: the kernel integrates drones in pairs
+    b = 601  # the kernel integrates blocks of 256 drones: two full ones and a part
     pos = rng.uniform(-5, 5, (b, 3)) + [0, 0, 6.5]
     vel = rng.uniform(-4, 4, (b, 3))
     yaw = rng.uniform(-np.pi, np.pi, b)
+    yaw[::7] = rng.uniform(-40, 40, len(yaw[::7]))  # the wrap beyond one turn
+    yaw[1] = np.nextafter(np.pi, 0)  # the edge of [-pi, pi)
     yr = rng.uniform(-1, 1, b)
     cmd = rng.uniform(-6, 6, (b, 3))
+    cmd[::5, :2] = vel[::5, :2] + 0.5  # the acceleration limit does not act (5 m/s^2)
     ycmd = rng.uniform(-1, 1, b)
     cfg = dyn.DynamicsConfig()
     p, v, y, r = dyn.step(pos, vel, yaw, yr, cmd, ycmd, 0.1, cfg)
@@ -36,6 +39,7 @@ def test_integrate_matches_reference_dynamics():
     np.testing.assert_allclose(kp, p, rtol=0, atol=1e-12)
     np.testing.assert_allclose(kv, v, rtol=0, atol=1e-12)
     np.testing.assert_allclose(ky, y, rtol=0, atol=1e-12)
+    assert (ky >= -np.pi).all() and (ky < np.pi).all()
     np.testing.assert_allclose(kr, r, rtol=0, atol=1e-12)
     # The box clamps and zeroes the velocity into the wall only.
     lo, hi = np.array([-1.0, -1.0, 5.0]), np.array([1.0, 1.0, 8.0])
