@@ -19,6 +19,11 @@ Scheme (the classic Cody-Waite / Cephes one, coefficients derived here, see belo
   ~1 ulp for |x| <= ``TRIG_MAX`` (tests/test_fastmath.py measures it); beyond, the reduced
   argument loses bits: callers check ``in_trig_range`` and fall back to ``math.sin`` there
   (outside the vectorised loop). NaN and +-inf give NaN.
+- ``exp``: k = rint(x / ln 2), r = x - k ln 2 (ln 2 in two parts, the first of 32 bits),
+  exp(r) from its Taylor series to r^13 (|r| <= ln 2 / 2: the rest < 0.05 ulp), times 2^k
+  made from its bits (two factors, so that subnormal results come out too). ~1 ulp;
+  overflow gives inf, underflow 0, NaN NaN. ``one_minus_tanh(y)`` = 2 / (1 + exp(2 y)),
+  the rewards' 1 - tanh(c e) (more accurate than 1 - tanh where tanh is near 1).
 - ``arcsin``: |y| <= 1/2: y + y^3 R(y^2); above: pi/2 - 2 asin(sqrt((1 - |y|) / 2)) with
   the same R, a degree-12 polynomial fitted on [0, 1/4] (Chebyshev fit in 200-bit
   arithmetic with mpmath, coefficients rounded to double; fit error 2e-17). |y| > 1 or
@@ -33,7 +38,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 # pi/2 = _PIO2_1 + _PIO2_2 + _PIO2_3 + _PIO2_4 to 7e-49 (the leading 33, 33, 33 and 53
 # bits of pi/2; 0x1.921fb544p+0, 0x1.0b4611a6p-34, 0x1.3198a2ep-69, 0x1.b839a252049c1p-104)
@@ -58,6 +65,15 @@ _S11, _S13, _S15, _S17 = (
 )
 _C4, _C6, _C8, _C10 = 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0, -1.0 / 3628800.0
 _C12, _C14, _C16 = 1.0 / 479001600.0, -1.0 / 87178291200.0, 1.0 / 20922789888000.0
+
+# ln 2 = _LN2_HI + _LN2_LO (_LN2_HI: 32 significant bits, 0x1.62e42feep-1)
+_LN2_HI = 0.6931471803691238
+_LN2_LO = 1.9082149292705877e-10
+_INV_LN2 = 1.4426950408889634
+# 1 / n!, n = 2 .. 13
+_E2, _E3, _E4, _E5 = 1.0 / 2.0, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0
+_E6, _E7, _E8, _E9 = 1.0 / 720.0, 1.0 / 5040.0, 1.0 / 40320.0, 1.0 / 362880.0
+_E10, _E11, _E12, _E13 = 1.0 / 3628800.0, 1.0 / 39916800.0, 1.0 / 479001600.0, 1.0 / 6227020800.0
 
 # (asin(s) - s) / s^3 as a polynomial in z = s^2 on [0, 1/4], highest degree first
 _ASIN_R = (
@@ -140,3 +156,42 @@ def arcsin(y):
     p = s + s * z * _asin_r(z)
     a = (_PIO2_HI - 2.0 * p) + _PIO2_LO if big else p
     return a * math.copysign(1.0, y)  # odd, arcsin(-0) = -0
+
+
+@intrinsic
+def _bits_as_float(typingctx, bits):
+    """The float64 whose IEEE 754 bits are the int64 ``bits`` (an LLVM bitcast, which
+    vectorises; numba has no scalar view of one type as another)."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return sig, codegen
+
+
+@njit(cache=True, inline="always")
+def _pow2(k):
+    """2.0 ** k for an integer-valued float k in [-1022, 1023]."""
+    return _bits_as_float((np.int64(k) + 1023) << 52)
+
+
+@njit(cache=True, inline="always")
+def exp(x):
+    """e^x, ~1 ulp; inf above ~709.78, 0 below ~-745.1, NaN for NaN (module docstring)."""
+    xc = x if x > -746.0 else -746.0  # (NaN -> -746: k stays an integer; NaN put back last)
+    xc = xc if xc < 710.0 else 710.0
+    k = np.rint(xc * _INV_LN2)
+    r = (xc - k * _LN2_HI) - k * _LN2_LO
+    p = _E10 + r * (_E11 + r * (_E12 + r * _E13))
+    p = _E6 + r * (_E7 + r * (_E8 + r * (_E9 + r * p)))
+    p = 1.0 + r * (1.0 + r * (_E2 + r * (_E3 + r * (_E4 + r * (_E5 + r * p)))))
+    k1 = np.floor(k * 0.5)  # 2^k = 2^k1 2^(k - k1), each factor a normal number
+    e = p * _pow2(k1) * _pow2(k - k1)
+    return x if x != x else e
+
+
+@njit(cache=True, inline="always")
+def one_minus_tanh(y):
+    """1 - tanh y = 2 / (1 + e^(2 y)), ~2 ulp; NaN for NaN (module docstring)."""
+    return 2.0 / (1.0 + exp(2.0 * y))

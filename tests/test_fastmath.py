@@ -127,16 +127,62 @@ def test_arcsin_error_in_ulp():
 
 
 def test_loops_compile_to_simd():
-    """The point of the module: a loop over sincos / arcsin has no libm call left and
-    runs on 256-bit registers (where the CPU has AVX2, as numba targets the host)."""
+    """The point of the module: a loop over sincos / arcsin / exp has no libm call left
+    and runs on 256-bit registers (where the CPU has AVX2, as numba targets the host)."""
     import llvmlite.binding as ll
 
     if "avx2" not in ll.get_host_cpu_features().flatten():
         pytest.skip("no AVX2 on this CPU")
-    _sincos(np.zeros(8))
-    _arcsin(np.zeros(8))
-    for fn in (_sincos_loop, _arcsin_loop):
-        asm = fn.inspect_asm(fn.signatures[0])
+    x = np.zeros(8)
+    for fn, args in (
+        (_sincos_loop, (x, x.copy(), x.copy())),
+        (_arcsin_loop, (x, x.copy())),
+        (_exp_loop, (x, x.copy(), x.copy())),
+    ):
+        fresh = njit(fn.py_func, error_model="numpy")  # (no assembly for cached code)
+        fresh(*args)
+        asm = fresh.inspect_asm(fresh.signatures[0])
         assert re.search(r"vmulpd\s+[^\n]*%ymm", asm), fn.__name__
         # numba calls libm through a loaded address: movabsq $sin, %reg; callq *%reg
-        assert not re.search(r"\$(sin|cos|asin|sincos)\b", asm), fn.__name__
+        assert not re.search(r"\$(sin|cos|asin|sincos|exp|tanh)\b", asm), fn.__name__
+
+
+@njit(cache=True, error_model="numpy")
+def _exp_loop(x, e, t):
+    for i in range(x.shape[0]):
+        e[i] = fm.exp(x[i])
+        t[i] = fm.one_minus_tanh(x[i])
+
+
+def _exp(x):
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    e, t = np.empty_like(x), np.empty_like(x)
+    _exp_loop(x, e, t)
+    return e, t
+
+
+def test_exp_and_one_minus_tanh():
+    rng = np.random.default_rng(4)
+    x = np.concatenate(
+        [
+            np.linspace(-745.0, 709.7, 300_001),
+            rng.uniform(-20, 20, 50_000),
+            np.geomspace(1e-300, 1.0, 1000),
+        ]
+    )
+    x = np.concatenate([x, -x[np.abs(x) < 709]])
+    e, t = _exp(x)
+    assert _ulps(e, np.exp(x)).max() <= 1.0  # subnormal results included (x < -708.4)
+    assert (e == np.exp(x)).mean() > 0.8
+    with np.errstate(over="ignore"):
+        ref = 2.0 / (1.0 + np.exp(2.0 * x))
+    # ~2 ulp each from the exact value (2 / (1 + e) rounds twice after exp), so <= 4 apart
+    assert _ulps(t, ref).max() <= 4.0
+    # against 1 - tanh: equal to its rounding (whose cancellation loses bits near 0)
+    np.testing.assert_allclose(t, 1.0 - np.tanh(x), rtol=1e-12, atol=2e-16)
+    s = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 709.79, -745.2, 1.0])
+    e, t = _exp(s)
+    np.testing.assert_array_equal(e[:4], [1.0, 1.0, np.inf, 0.0])
+    assert np.isnan(e[4]) and e[5] == np.inf and e[6] == 0.0 and _ulps(e[7], np.e) <= 1.0
+    np.testing.assert_array_equal(t[[0, 1, 2, 3]], [1.0, 1.0, 0.0, 2.0])
+    assert np.isnan(t[4])
