@@ -36,34 +36,31 @@ _TWO_PI = 2.0 * math.pi
 @njit(cache=True, inline="always")
 def _sincos1(y):
     """(sin y, cos y) of one angle: fastmath's in its range, libm's beyond (the same
-    numbers as _sincos_columns gives, so that view's cos / sin cache stays exact)."""
+    numbers as _sincos_flat gives, so that view's cos / sin cache stays exact)."""
     if fm.in_trig_range(y):
         return fm.sincos(y)
     return math.sin(y), math.cos(y)
 
 
 @njit(cache=True)
-def _sincos_columns(ang, base=None):
-    """cos and sin (K, N) of ang (N, K), or of base[n] - ang[n, k] with ``base`` (N,),
-    through fastmath, drone column by drone column: the inner loop over scenes has no libm
-    call, so it is vectorised (~5x faster per element). Angles beyond fastmath's range
-    then go through libm (_sincos1's numbers)."""
+def _sincos_flat(ang, base=None):
+    """cos and sin (N K,) of ang (N, K), or of base[n] - ang[n, k] with ``base`` (N,),
+    flat in scene-major order, through fastmath: the loop has no libm call and runs over
+    contiguous memory, so it is vectorised (~5x faster per element than libm). Angles
+    beyond fastmath's range then go through libm (_sincos1's numbers)."""
     n_s, k_n = ang.shape
-    c = np.empty((k_n, n_s))
-    s = np.empty((k_n, n_s))
-    a = np.empty((k_n, n_s))
-    for k in range(k_n):
-        if base is None:
-            for n in range(n_s):
-                a[k, n] = ang[n, k]
-        else:
-            for n in range(n_s):
-                a[k, n] = base[n] - ang[n, k]
-        for n in range(n_s):
-            s[k, n], c[k, n] = fm.sincos(a[k, n])
-        for n in range(n_s):
-            if not fm.in_trig_range(a[k, n]):
-                s[k, n], c[k, n] = math.sin(a[k, n]), math.cos(a[k, n])
+    n_a = n_s * k_n
+    a = np.empty(n_a)
+    for n in range(n_s):
+        for k in range(k_n):
+            a[n * k_n + k] = ang[n, k] if base is None else base[n] - ang[n, k]
+    c = np.empty(n_a)
+    s = np.empty(n_a)
+    for i in range(n_a):
+        s[i], c[i] = fm.sincos(a[i])
+    for i in range(n_a):
+        if not fm.in_trig_range(a[i]):
+            s[i], c[i] = math.sin(a[i]), math.cos(a[i])
     return c, s
 
 
@@ -232,12 +229,12 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
     """
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
-    cos_y, sin_y = _sincos_columns(yaw)
+    cos_y, sin_y = _sincos_flat(yaw)
     for n in range(n_s):
         pd = np.inf
         for k in range(k_n):
-            c = cos_y[k, n]
-            s = sin_y[k, n]
+            c = cos_y[n * k_n + k]
+            s = sin_y[n * k_n + k]
             if cs is not None:
                 cs[n, k, 0] = c
                 cs[n, k, 1] = s
@@ -328,9 +325,9 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
     n_s, k_n, _ = pos.shape
     order = np.empty(max(k_n - 1, 1), dtype=np.int64)
     dist = np.empty(max(k_n - 1, 1))
-    # cos / sin (K, N) of the person's yaw relative to each drone's, once per drone (each
+    # cos / sin (N K,) of the person's yaw relative to each drone's, once per drone (each
     # is also a teammate's entry of the others: the same numbers), in a vectorised pass
-    crel, srel = _sincos_columns(yaw, person_yaw)
+    crel, srel = _sincos_flat(yaw, person_yaw)
     for n in range(n_s):
         for k in range(k_n):
             a = n * k_n + k
@@ -355,8 +352,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
                 out[a, 4] = -s * vx + c * vy
                 out[a, 5] = person_vel[n, 2]
                 col = 6
-            out[a, col] = crel[k, n]
-            out[a, col + 1] = srel[k, n]
+            out[a, col] = crel[a]
+            out[a, col + 1] = srel[a]
             col += 2
             # Teammates in index order, then a stable insertion sort by horizontal distance.
             m = 0
@@ -380,8 +377,8 @@ def observe(pos, yaw, person_pos, person_vel, person_yaw, include_velocity, out,
                 out[a, col] = c * dx + s * dy
                 out[a, col + 1] = -s * dx + c * dy
                 out[a, col + 2] = pos[n, j, 2] - pos[n, k, 2]
-                out[a, col + 3] = crel[j, n]
-                out[a, col + 4] = srel[j, n]
+                out[a, col + 3] = crel[n * k_n + j]
+                out[a, col + 4] = srel[n * k_n + j]
                 col += 5
 
 
@@ -483,60 +480,90 @@ def geometry_term_params(rc) -> np.ndarray:
     ], dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _concol_term(d, prm, half_pi, span, pfac):
+    """``rewards.continuous_collision_reward`` of one distance (the potential near)."""
+    if d <= prm[_G_LOW]:  # the potential field (rare)
+        if d < prm[_G_PTHR]:
+            z = max(half_pi * (d - prm[_G_PINF]) / span, prm[_G_PZMIN])
+            z = min(z, half_pi)
+            v = max(pfac * (1.0 / math.tan(z) + z - half_pi), 0.0)
+        else:
+            v = 0.0
+        return -min(v, prm[_G_PCLAMP])
+    if d <= prm[_G_HIGH]:
+        return prm[_G_MID]
+    return prm[_G_FAR]
+
+
+@njit(cache=True, error_model="numpy")  # no ZeroDivisionError check: it blocks SIMD
 def geometry_terms(d_px, horiz, d_h, d_3, prm, do_center, do_col, do_concol, center, col,
                    concol):
     """``rewards.centering_reward`` (d_px, horiz (N, K)), ``rewards.pairwise_mean`` of
     ``collision_reward`` (d_h (N, K, K)) and of ``continuous_collision_reward`` (d_3) into
-    center / col / concol (N, K), those requested; the same formulas (tanh and tan may
-    differ from numpy's in the last bit; tested to 1e-12). One pass instead of ~20 numpy
-    temporaries over (N, K, K)."""
+    center / col / concol (N, K), those requested; the same formulas (1 - tanh is
+    fastmath's 2 / (1 + e^2x), within ~1e-16 of numpy's 1 - tanh; tested to 1e-12). One
+    pass instead of ~20 numpy temporaries over (N, K, K): drone column by drone column,
+    the loops over scenes are branch-free and vectorised; the scenes with a pair inside
+    the potential field's range (rare: it calls tan) are then redone one by one."""
     n_s, k_n = d_px.shape
     half_pi = 0.5 * math.pi
     span = prm[_G_PTHR] - prm[_G_PINF]
     pfac = prm[_G_PGAIN] * half_pi / span
-    for n in range(n_s):
-        for k in range(k_n):
-            if do_center:
-                r = 1.0 - math.tanh(prm[_G_C1] * d_px[n, k])
-                if not np.isfinite(r):
-                    r = 0.0
-                if prm[_G_GATE] != 0.0:
-                    h = horiz[n, k]
-                    if not (h >= prm[_G_GLO] and h <= prm[_G_GHI]):
-                        r = prm[_G_GF] * r
-                center[n, k] = r
-            if k_n < 2:
-                if do_col:
-                    col[n, k] = 0.0
-                if do_concol:
-                    concol[n, k] = 0.0
-                continue
+    c1 = prm[_G_C1]
+    gated = prm[_G_GATE] != 0.0
+    glo, ghi, gf = prm[_G_GLO], prm[_G_GHI], prm[_G_GF]
+    clo, chi, cin, cout = prm[_G_CLO], prm[_G_CHI], prm[_G_CIN], prm[_G_COUT]
+    low, high, mid, far = prm[_G_LOW], prm[_G_HIGH], prm[_G_MID], prm[_G_FAR]
+    acc = np.empty(n_s)
+    if do_center:  # flat: contiguous loads and stores (columns of stride K vectorise badly)
+        dpf = d_px.ravel()
+        hf = horiz.ravel()
+        cf = center.reshape(-1)  # a view (the output arrays are C-contiguous)
+        for i in range(n_s * k_n):
+            r = fm.one_minus_tanh(c1 * dpf[i])
+            r = r if r == r else 0.0  # NaN (box undefined) scores 0
+            h = hf[i]
+            r = r if (not gated or (h >= glo and h <= ghi)) else gf * r
+            cf[i] = r
+    for k in range(k_n):
+        if k_n < 2:
             if do_col:
-                s = 0.0
-                for m in range(k_n):
-                    if m != k:
-                        d = d_h[n, k, m]
-                        s += (prm[_G_CIN] if d >= prm[_G_CLO] and d < prm[_G_CHI]
-                              else prm[_G_COUT])
-                col[n, k] = s / (k_n - 1)
+                for n in range(n_s):
+                    col[n, k] = 0.0
             if do_concol:
-                s = 0.0
+                for n in range(n_s):
+                    concol[n, k] = 0.0
+            continue
+        if do_col:
+            acc[:] = 0.0
+            for m in range(k_n):
+                if m != k:
+                    for n in range(n_s):
+                        d = d_h[n, k, m]
+                        acc[n] += cin if (d >= clo and d < chi) else cout
+            for n in range(n_s):
+                col[n, k] = acc[n] / (k_n - 1)
+        if do_concol:
+            acc[:] = 0.0
+            for m in range(k_n):
+                if m != k:
+                    for n in range(n_s):
+                        d = d_3[n, k, m]
+                        acc[n] += mid if d <= high else far  # the near field: below
+            for n in range(n_s):
+                concol[n, k] = acc[n] / (k_n - 1)
+    if do_concol and k_n > 1:
+        for n in range(n_s):
+            near = False
+            for k in range(k_n):
                 for m in range(k_n):
-                    if m == k:
-                        continue
-                    d = d_3[n, k, m]
-                    if d <= prm[_G_LOW]:  # the potential field (rare)
-                        if d < prm[_G_PTHR]:
-                            z = max(half_pi * (d - prm[_G_PINF]) / span, prm[_G_PZMIN])
-                            z = min(z, half_pi)
-                            v = max(pfac * (1.0 / math.tan(z) + z - half_pi), 0.0)
-                        else:
-                            v = 0.0
-                        t = -min(v, prm[_G_PCLAMP])
-                    elif d <= prm[_G_HIGH]:
-                        t = prm[_G_MID]
-                    else:
-                        t = prm[_G_FAR]
-                    s += t
-                concol[n, k] = s / (k_n - 1)
+                    if m != k and d_3[n, k, m] <= low:
+                        near = True
+            if near:
+                for k in range(k_n):
+                    s = 0.0
+                    for m in range(k_n):
+                        if m != k:
+                            s += _concol_term(d_3[n, k, m], prm, half_pi, span, pfac)
+                    concol[n, k] = s / (k_n - 1)
