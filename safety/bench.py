@@ -32,7 +32,9 @@ Timings, per drone per tick, in microseconds:
 - ``filter_replay_us_*``: a sample of the recorded calls replayed back to back, best of 3
   wall times (warm caches, no preemption): the floor of the filter's own cost.
 
-The collector is off inside timed batches (the harness, not the filter, makes the
+The episodes fly the default, compiled filter; ``--backend python`` flies the pure-Python
+reference on the same episodes (same seed, same draws), to
+compare the two costs in one sitting. The collector is off inside timed batches (the harness, not the filter, makes the
 garbage). ``--unfiltered`` flies the same adversaries without the filter, to show the
 checks do catch violations. ``bad_episodes`` lists the global index of every episode with
 a violation (none is ever left out of the counts); ``--only-batch B`` flies just batch B of
@@ -156,7 +158,7 @@ def random_fence(rng: np.random.Generator) -> Geofence:
 
 
 def make_episode(rng: np.random.Generator, cfg: SafetyConfig, drones: int,
-                 adversary: str | None = None) -> Episode:
+                 adversary: str | None = None, backend: str = "compiled") -> Episode:
     fence = random_fence(rng)
     person_xy = (float(rng.uniform(-6, 6)), float(rng.uniform(-6, 6)))
     starts = []
@@ -183,7 +185,7 @@ def make_episode(rng: np.random.Generator, cfg: SafetyConfig, drones: int,
         a = rng.uniform(0, 2 * np.pi)
         tgt[i] = (200 * math.cos(a), 200 * math.sin(a),
                   rng.choice([fence.min_alt_m - 50.0, fence.max_alt_m + 50.0]))
-    return Episode(fence, SafetyFilter(cfg, fence), np.array(starts),
+    return Episode(fence, SafetyFilter(cfg, fence, backend=backend), np.array(starts),
                    rng.uniform(-np.pi, np.pi, drones), adv, tgt,
                    rng.uniform(-1.0, 1.0, drones) * 3.0, int(rng.integers(0, 3)),
                    int(rng.integers(0, 3)), float(rng.choice([0.0, 0.1, 0.3])), person_xy)
@@ -362,7 +364,9 @@ def run(args) -> int:
             b += 1
             continue
         rng = np.random.default_rng([args.seed, b])
-        eps = [make_episode(rng, cfg, args.drones) for _ in range(n)]
+        eps = [make_episode(rng, cfg, args.drones, backend=args.backend) for _ in range(n)]
+        if eps[0].filt.backend != args.backend:
+            raise RuntimeError(f"the {args.backend} filter is unavailable (see the warning)")
         # The harness allocates many short-lived messages; with the collector on, its
         # pauses land inside timed filter calls. Collect between batches instead (a flight
         # loop would gc.freeze() after start-up for the same reason).
@@ -441,6 +445,7 @@ def run(args) -> int:
         total["load_avg_1min"] = os.getloadavg()[0]
     except OSError:
         pass
+    total["backend"] = args.backend
     total["seed"] = args.seed
     total["steps_per_episode"] = args.steps
     total["drones"] = args.drones
@@ -470,3 +475,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--unfiltered", action="store_true",
                         help="fly the adversaries without the filter (shows they do violate)")
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    parser.add_argument("--backend", choices=("compiled", "python"), default="compiled",
+                        help="SafetyFilter backend: the numba kernel (default, what flies) or "
+                             "the pure-Python reference")

@@ -43,18 +43,32 @@ How it keeps the vehicle safe (the argument the property tests check):
    (``fence_breach``, FailsafeInputs.fence_breached). The ``infeasible`` intervention
    reports every such tick.
 
-Pure code: no I/O, no clock (``now`` is an argument), plain Python floats for speed
-(3-vectors are cheaper as floats than as numpy arrays at this size: measured by the
-bench). The heading<->world rotation is written out inline for the same reason; it is
-aircap.core.frames.heading_to_world / world_to_heading (a test checks they agree).
+Pure code: no I/O, no clock (``now`` is an argument). Two backends compute the same
+thing. ``"python"`` (``_filter_python``, the reference) works on plain Python floats
+(3-vectors were cheaper as floats than as numpy arrays at this size, measured by the
+bench), with the heading<->world rotation written out inline (it is
+aircap.core.frames.heading_to_world / world_to_heading; a test checks they agree).
+``"compiled"``, the default, does the same arithmetic in a numba kernel
+(aircap.safety.kernel) on arrays packed once at construction. The input checks (the
+holds, ``invalid_count``) and the building of the returned objects stay here, in
+Python, for both. The kernel is compiled, or loaded from numba's cache, by the
+constructor's warm-up call, which is also checked against the Python filter, so a
+control tick never compiles. Where numba is missing or that fails, the filter logs a
+warning and runs the Python path. tests/test_safety_kernel.py checks that the two
+backends agree (command, intervention kinds, amounts, details, holds). One compiled
+filter reuses its buffers from call to call, so don't call it from two threads at once.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
+
+import numpy as np
 
 from aircap.core.messages import DroneState, PersonEstimate, VelocityCommand
 from aircap.safety.config import SafetyConfig
@@ -114,6 +128,16 @@ SEPARATION = "separation"
 SEPARATION_HARD = "separation_hard"
 PERSON = "person_keepout"
 INFEASIBLE = "infeasible"
+_D_BREACH = "outside the fence: no horizontal fence limits (failsafe)"
+_D_ACCEL = "kept within accel x tau of the velocity"
+_D_INFEASIBLE = "limits conflict; the person keep-out core, then the fence won"
+
+# The compiled path's buffers are sized for this many teammates at first (grown on demand).
+_TEAMMATES_PREALLOCATED = 8
+_PACKERS: dict[int, struct.Struct] = {}  # the call's input layout, per teammate count
+_RECS: dict = {}  # unpackers of n intervention records
+_UNPACK4 = struct.Struct("4d").unpack_from
+_log = logging.getLogger(__name__)
 
 
 def _cap(D: float, b2: float, T: float) -> float:
@@ -245,9 +269,10 @@ def _exact_projection(u0, cons, amounts, vmax, vzmax):
     return None
 
 
-def _inside_test(fence: Geofence):
-    """Geofence.contains_xy with the ray-casting edges precomputed (same arithmetic, a
-    test checks they agree): the filter asks it near boundaries every tick."""
+def _inside_parts(fence: Geofence):
+    """What the exact inside test reads: exclusion circles (cx, cy, r^2), exclusion
+    polygons' ray-casting edges (xi, yi, yj, dx, dy), the same for inclusions, and whether
+    there is any inclusion region (the compiled filter packs the same numbers)."""
 
     def edges(poly):
         out = []
@@ -259,11 +284,17 @@ def _inside_test(fence: Geofence):
                 out.append((xi, yi, yj, xj - xi, yj - yi))
         return tuple(out)
 
-    exc_c = tuple((cx, cy, r * r) for cx, cy, r in fence.exclusion_circles)
-    exc_p = tuple(edges(p) for p in fence.exclusion_polygons)
-    inc_c = tuple((cx, cy, r * r) for cx, cy, r in fence.inclusion_circles)
-    inc_p = tuple(edges(p) for p in fence.inclusion_polygons)
-    has_inc = fence.has_inclusion
+    return (tuple((cx, cy, r * r) for cx, cy, r in fence.exclusion_circles),
+            tuple(edges(p) for p in fence.exclusion_polygons),
+            tuple((cx, cy, r * r) for cx, cy, r in fence.inclusion_circles),
+            tuple(edges(p) for p in fence.inclusion_polygons),
+            fence.has_inclusion)
+
+
+def _inside_test(fence: Geofence):
+    """Geofence.contains_xy with the ray-casting edges precomputed (same arithmetic, a
+    test checks they agree): the filter asks it near boundaries every tick."""
+    exc_c, exc_p, inc_c, inc_p, has_inc = _inside_parts(fence)
 
     def crossings(x, y, es):
         inside = False
@@ -300,13 +331,15 @@ class _Grid:
     CELL_M = 4.0
 
     def __init__(self, fence: Geofence, segs, box: float):
-        import numpy as np  # construction only; the per-tick path is plain floats
-
         self.box = box
         pts = [(s[0], s[1]) for s in segs] + [(s[0] + s[2], s[1] + s[3]) for s in segs]
         pts += [(cx + sx * r, cy + sy * r) for cx, cy, r in fence.exclusion_circles
                 for sx in (-1, 1) for sy in (-1, 1)]
         self.empty = (-1, (), ())
+        # per cell, the indices into segs / fence.exclusion_circles (the compiled filter's
+        # CSR arrays)
+        self.cell_segs: list[list[int]] = []
+        self.cell_circles: list[list[int]] = []
         if not pts:
             self.nx = self.ny = 0
             self.x0 = self.y0 = 0.0
@@ -349,9 +382,13 @@ class _Grid:
         self.cells = []
         for k in range(nC):
             flag = (1 if inside[k] else 0) if dmin[k] > half_diag + 1e-6 else -1
-            ss = tuple(segs[i] for i in np.flatnonzero(near_s[k]))
-            cc = tuple((int(i), *circ[i]) for i in np.flatnonzero(near_c[k]))
+            si = [int(i) for i in np.flatnonzero(near_s[k])]
+            ci = [int(i) for i in np.flatnonzero(near_c[k])]
+            ss = tuple(segs[i] for i in si)
+            cc = tuple((i, *circ[i]) for i in ci)
             self.cells.append((flag, ss, cc))
+            self.cell_segs.append(si)
+            self.cell_circles.append(ci)
         self.outside = (0 if fence.has_inclusion else -1, (), ())
 
     def cell(self, x: float, y: float):
@@ -364,6 +401,21 @@ class _Grid:
         return self.outside if self.nx else self.empty
 
 
+def _entry_point(dispatcher):
+    """The compiled function's own CPython wrapper (numba's CompileResult.entry_point),
+    called without the dispatcher's per-call type dispatch. Measured (bench loop, cold
+    caches): the dispatcher's typeof / overload lookup is most of a call's overhead, and
+    the filter's arguments always have the one signature compiled (C-contiguous float64,
+    int64, float64, float64 vectors). Falls back to the dispatcher itself where numba does
+    not expose it."""
+    try:
+        (sig,) = dispatcher.signatures
+        ep = dispatcher.overloads[sig].entry_point
+    except Exception:  # (another numba version's internals: the dispatcher is correct)
+        return dispatcher
+    return ep if callable(ep) else dispatcher
+
+
 class SafetyFilter:
     """Command in, safe command out (see the module docstring).
 
@@ -371,11 +423,14 @@ class SafetyFilter:
     ``invalid_input`` intervention (counted in ``invalid_count``).
     """
 
-    def __init__(self, cfg: SafetyConfig, fence: Geofence | None):
+    def __init__(self, cfg: SafetyConfig, fence: Geofence | None, backend: str = "compiled"):
         if not isinstance(cfg, SafetyConfig):
             raise ValueError("SafetyFilter needs a SafetyConfig")
         if fence is not None and not isinstance(fence, Geofence):
             raise ValueError("SafetyFilter fence must be a Geofence or None")
+        if backend not in ("compiled", "python"):
+            raise ValueError(f"SafetyFilter backend must be 'compiled' or 'python', not "
+                             f"{backend!r}")
         self.cfg = cfg
         self.fence = fence
         self.invalid_count = 0
@@ -449,6 +504,199 @@ class SafetyFilter:
         g = self._grid
         self._gridk = (g.x0, g.y0, g.inv, g.nx, g.ny, g.cells,
                        g.outside if g.nx else g.empty) if g is not None else None
+        #: "compiled" (aircap.safety.kernel) or "python" (this module's reference code):
+        #: what filter() runs; "python" also where the compiled filter could not be set up.
+        self.backend = "python"
+        self._kernel = None
+        if backend == "compiled":
+            self._setup_compiled()
+
+    # ------------------------------------------------------------ the compiled path
+    def _setup_compiled(self) -> None:
+        """Pack the kernel's arrays and warm it up with one call here, so that its compile
+        (or its load from numba's cache, next to the sources) happens at construction,
+        never in a control tick. The warm-up call is checked against the Python filter.
+        Any failure (numba missing, a compile error, a mismatch) leaves the Python path in
+        charge with a logged warning: construction does not fail for it."""
+        try:
+            from aircap.safety import kernel as K
+
+            fence = self.fence
+            extra = (self._lag, self._bxy2, self._bz2, self._bmix2, self._vbound,
+                     self._age_rate, self._reach, self._vzbound, self._vxybound,
+                     self._reach_fence, self._alt_hi, self._alt_lo)
+            parts = _inside_parts(fence) if fence is not None else ((), (), (), (), False)
+            self._fp, self._ip = K.pack_params(self._k, extra, _ESCAPE_SLACK_M_S, _ROTATIONS,
+                                               _TILTS, self._grid, self._segs, fence, parts)
+            self._fmax = int(self._ip[K.I_FMAX])
+            self._in_tm, self._tm_w = K.IN_TM, K.TM_W
+            self._cap = -1
+            self._grow(_TEAMMATES_PREALLOCATED)
+            kinds = [""] * 13
+            fixed: list[str] = [""] * 13  # "": the detail depends on the labels
+            for code, kind, detail in (
+                    (K.K_YAW, YAW_RATE, self._d_yaw), (K.K_VXY, SPEED_XY, self._d_vxy),
+                    (K.K_VZ, SPEED_Z, self._d_vz), (K.K_POT, POTENTIAL, "repulsive push"),
+                    (K.K_BREACH, FENCE_BREACH, _D_BREACH), (K.K_ACCEL, ACCEL, _D_ACCEL),
+                    (K.K_ALT, ALTITUDE, ""), (K.K_FENCE_SEG, FENCE, ""),
+                    (K.K_FENCE_CIRC, FENCE, ""), (K.K_SEP, SEPARATION, ""),
+                    (K.K_SEP_HARD, SEPARATION_HARD, ""), (K.K_PERSON, PERSON, ""),
+                    (K.K_INFEASIBLE, INFEASIBLE, _D_INFEASIBLE)):
+                kinds[code] = kind
+                fixed[code] = detail
+            self._recs = {float(c): (kinds[c], fixed[c]) for c in range(13)}
+            self._codes = (K.K_ALT, K.K_FENCE_SEG, K.K_FENCE_CIRC, K.K_PERSON)
+            self._seg_labels = tuple(sg[8] for sg in self._segs)
+            self._circ_labels = tuple(f"exclusion circle {k}"
+                                      for k in range(len(self._excl_circles)))
+            self._details: dict = {}
+            self._kernel = K.filter_kernel
+            self._warm_up()  # compiles, or loads from the cache, and checks one call
+            self._kernel = _entry_point(K.filter_kernel)
+        except Exception as e:  # never fail a flight's start-up for the fast path
+            self._kernel = None
+            self.backend = "python"
+            _log.warning("SafetyFilter: compiled filter unavailable (%s: %s); using the "
+                         "Python filter", type(e).__name__, e)
+            return
+        self.backend = "compiled"
+
+    def _grow(self, nt: int) -> None:
+        """(Re)allocate the call's buffers for ``nt`` teammates (doubling): sized by the
+        largest swarm seen, so a bigger one costs one reallocation, not a fallback."""
+        from aircap.safety.kernel import out_size
+
+        cap = max(nt, 2 * self._cap)
+        self._inp = np.zeros(self._in_tm + self._tm_w * cap)
+        self._out = np.zeros(out_size(self._fmax, cap))
+        self._cap = cap
+
+    def _warm_up(self) -> None:
+        fence = self.fence
+        lo, hi = (fence.min_alt_m, fence.max_alt_m) if fence is not None else (0.0, 10.0)
+        z = 0.5 * (lo + hi) if math.isfinite(lo + hi) else 5.0
+        own = DroneState(0.0, 0, (0.0, 0.0, z), (0.5, 0.0, 0.0), 0.1)
+        mates = [(DroneState(0.0, 1, (1.5, 0.5, z), (0.0, 0.0, 0.0), 0.0), 0.1)]
+        person = PersonEstimate(0.0, (3.0, 0.0, z - 1.0), (0.5, 0.0, 0.0), 0.0, 0.2)
+        cmd = VelocityCommand(0.0, (9.0, 1.0, 3.0), 2.0)
+        a, ia = self.filter(0.1, own, cmd, mates, person)
+        b, ib = self._filter_python(0.1, own, cmd, mates, person)
+        self.invalid_count = 0
+        va = (*a.velocity_heading_m_s, a.yaw_rate_rad_s)
+        vb = (*b.velocity_heading_m_s, b.yaw_rate_rad_s)
+        if any(abs(x - y) > 1e-9 for x, y in zip(va, vb)) or \
+                [i.kind for i in ia] != [i.kind for i in ib]:
+            raise RuntimeError(f"the compiled filter's warm-up call disagrees with the Python "
+                               f"filter: {a} {ia} != {b} {ib}")
+
+    def _detail(self, code, a, b) -> str:
+        """The detail string of a record whose detail depends on its labels."""
+        k_alt, k_seg, k_circ, k_person = self._codes
+        if code == k_alt:
+            return "max altitude" if a == 0.0 else "min altitude"
+        if code == k_seg:
+            return self._seg_labels[int(a)]
+        if code == k_circ:
+            return self._circ_labels[int(a)]
+        key = (code, a, b)
+        d = self._details.get(key)
+        if d is None:  # teammate / person: formatted once per (label, age) and reused
+            if code == k_person:
+                d = f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
+            else:
+                d = f"teammate {int(a)} (age {b:.2f} s)"
+            if len(self._details) > 4096:
+                self._details.clear()
+            self._details[key] = d
+        return d
+
+    def filter(self, now: float, own: DroneState, cmd: VelocityCommand,
+               teammates: Sequence[tuple[DroneState, float]],
+               person: PersonEstimate | None) -> tuple[VelocityCommand, list[Intervention]]:
+        """Return the safe command (heading frame, like ``cmd``) and the interventions.
+
+        The input checks below are _filter_python's, word for word (the same holds and
+        ``invalid_count``); the arithmetic runs in aircap.safety.kernel."""
+        kernel = self._kernel
+        if kernel is None:
+            return self._filter_python(now, own, cmd, teammates, person)
+        t_out = now if isinstance(now, (int, float)) and _isfinite(now) else 0.0
+        try:
+            px, py, pz = own.position_enu_m
+            vx, vy, vz = own.velocity_enu_m_s
+            yaw = own.yaw_rad
+            hx, hy, hz = cmd.velocity_heading_m_s
+            wr = cmd.yaw_rate_rad_s
+            own_id = own.drone_id
+            if person is not None:
+                pp, pv, pstd, pt = (person.position_enu_m, person.velocity_enu_m_s,
+                                    person.position_std_m, person.t_s)
+            ok = _isfinite(now + px + py + pz + vx + vy + vz + yaw + hx + hy + hz + wr)
+            # (the inputs in the kernel's layout, IN_*: NT and the person filled below)
+            vals = [now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr, 0.0, 0.0, 0.0, 0.0,
+                    0.0, 0.0, 0.0, 0.0, 0.0, 0]
+            # One pass over the teammates, with the same checks in the same order as
+            # _filter_python (every attribute read; each sum only while all is finite).
+            nt = 0
+            oint = own_id.__class__ is int
+            for s, a in teammates:
+                tp, tv, ta, tid = s.position_enu_m, s.velocity_enu_m_s, float(a), s.drone_id
+                if ok:
+                    ok = _isfinite(tp[0] + tp[1] + tp[2] + tv[0] + tv[1] + tv[2] + ta)
+                    # the coincident split's side (by drone id, else by index)
+                    first = own_id > tid if oint and tid.__class__ is int else nt % 2 == 0
+                    vals += (tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
+                             1.0 if first else 0.0)
+                nt += 1
+            if person is not None:
+                ok = ok and _isfinite(pp[0] + pp[1] + pp[2] + pv[0] + pv[1] + pv[2] + pt)
+            ok = ok and -1e6 < px < 1e6 and -1e6 < py < 1e6 and -1e6 < pz < 1e6 and \
+                vx * vx + vy * vy + vz * vz < 1e4
+        except (TypeError, ValueError, AttributeError, IndexError):
+            return self._hold(t_out, "malformed input")
+        if not ok:
+            return self._hold(t_out, "non-finite input (own state, command, teammate or "
+                                     "person)")
+        if nt > self._cap:
+            self._grow(nt)
+        vals[21] = nt
+        if person is not None:
+            vals[12:21] = (1.0, pp[0], pp[1], pp[2], pv[0], pv[1], pv[2], pstd, pt)
+        packer = _PACKERS.get(nt)
+        if packer is None:
+            packer = _PACKERS[nt] = struct.Struct(f"{self._in_tm + self._tm_w * nt}d").pack_into
+        try:
+            packer(self._inp, 0, *vals)
+        except (TypeError, ValueError, OverflowError, struct.error):
+            # (a non-number position_std_m, where _filter_python raises)
+            return self._hold(t_out, "malformed input")
+        out = self._out
+        n = kernel(self._fp, self._ip, self._inp, out)
+        if n < 0:  # absurd (finite but huge) inputs overflowed
+            return self._hold(t_out, "input values out of range")
+        hx, hy, uz, wr = _UNPACK4(out)
+        ivs: list[Intervention] = []
+        if n:
+            rs = _RECS.get(n)
+            if rs is None:
+                rs = _RECS[n] = struct.Struct(f"{4 * n}d").unpack_from
+            it = iter(rs(out, 32))
+            recs = self._recs
+            app = ivs.append
+            for code, amount, a, b in zip(it, it, it, it):
+                kd = recs[code]  # (kind, detail or None), by the float code
+                o = _new(Intervention)  # as _iv, inline: this runs per intervention
+                d = o.__dict__
+                d["kind"] = kd[0]
+                d["amount"] = amount
+                d["detail"] = kd[1] or self._detail(code, a, b)
+                app(o)
+        o = _new(VelocityCommand)  # as _iv: skips the frozen __init__'s __setattr__ calls
+        d = o.__dict__
+        d["t_s"] = t_out
+        d["velocity_heading_m_s"] = (hx, hy, uz)
+        d["yaw_rate_rad_s"] = wr
+        return o, ivs
 
     # ------------------------------------------------------------------ helpers
     def _hold(self, t: float, why: str) -> tuple[VelocityCommand, list[Intervention]]:
@@ -641,10 +889,11 @@ class SafetyFilter:
         return self.fence is not None and not self.fence.contains(pos)
 
     # ------------------------------------------------------------------ the filter
-    def filter(self, now: float, own: DroneState, cmd: VelocityCommand,
-               teammates: Sequence[tuple[DroneState, float]],
-               person: PersonEstimate | None) -> tuple[VelocityCommand, list[Intervention]]:
-        """Return the safe command (heading frame, like ``cmd``) and the interventions."""
+    def _filter_python(self, now: float, own: DroneState, cmd: VelocityCommand,
+                       teammates: Sequence[tuple[DroneState, float]],
+                       person: PersonEstimate | None
+                       ) -> tuple[VelocityCommand, list[Intervention]]:
+        """filter() in plain Python: the reference (``backend="python"``)."""
         t_out = now if isinstance(now, (int, float)) and _isfinite(now) else 0.0
         try:
             px, py, pz = own.position_enu_m
@@ -812,8 +1061,7 @@ class SafetyFilter:
                     if b > vb_xy:
                         cons.append((nx, ny, 0.0, b, FENCE, f"exclusion circle {k}"))
             else:
-                out.append(_iv(FENCE_BREACH, 0.0, "outside the fence: no horizontal "
-                                                  "fence limits (failsafe)"))
+                out.append(_iv(FENCE_BREACH, 0.0, _D_BREACH))
 
         n_sep = 0
         if tm:
@@ -925,7 +1173,7 @@ class SafetyFilter:
             shaped += vz - uz - rz_
             uz = vz - rz_
         if shaped > 0.0:
-            out.append(_iv(ACCEL, shaped, "kept within accel x tau of the velocity"))
+            out.append(_iv(ACCEL, shaped, _D_ACCEL))
         # the speed limits hold after the push, and when the vehicle is already faster
         sp = math.hypot(ux, uy)
         if sp > vmax:
@@ -1017,8 +1265,7 @@ class SafetyFilter:
                              f"person {'envelope' if j == -1 else 'core'} (age {age:.2f} s)")
                 out.append(_iv(kind, a, label))
         if worst > 1e-6:
-            out.append(_iv(INFEASIBLE, worst, "limits conflict; the person keep-out core, "
-                                              "then the fence won"))
+            out.append(_iv(INFEASIBLE, worst, _D_INFEASIBLE))
         return self._finish(t_out, ux, uy, uz, wr, cy, sy, out)
 
     def _finish(self, t, ux, uy, uz, wr, cy, sy, out):

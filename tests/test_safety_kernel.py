@@ -1,0 +1,273 @@
+"""The compiled safety filter (aircap.safety.kernel, SafetyFilter's default backend) against
+the pure-Python reference (``backend="python"``): the same command (to 1e-9), the same
+intervention kinds, amounts (to 1e-9) and details, the same holds and invalid_count, over
+random fences, states, teammates, person estimates and adversarial commands, and over
+closed-loop bench episodes (which reach the escape planes, the active-set solve and the
+infeasible priority order). Plus the backend's construction: warm-up, fallback, growth."""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_safety_props import T, fences, fly
+
+from aircap.core.messages import DroneState, PersonEstimate, VelocityCommand
+from aircap.safety import Geofence, SafetyConfig, SafetyFilter
+from aircap.safety import filter as filter_mod
+from aircap.safety.bench import make_episode, run_batch
+
+CFG = SafetyConfig()
+NOPF = SafetyConfig(potential_enabled=False)
+DIFF = settings(max_examples=120, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+
+
+def pair(cfg, fence):
+    c = SafetyFilter(cfg, fence)
+    p = SafetyFilter(cfg, fence, backend="python")
+    assert c.backend == "compiled", "the compiled filter did not set up (see the warning)"
+    assert p.backend == "python"
+    return c, p
+
+
+def assert_same(a, b, where=""):
+    (ca, ia), (cb, ib) = a, b
+    va = (ca.t_s, *ca.velocity_heading_m_s, ca.yaw_rate_rad_s)
+    vb = (cb.t_s, *cb.velocity_heading_m_s, cb.yaw_rate_rad_s)
+    assert all(math.isfinite(x) for x in va), where
+    np.testing.assert_allclose(va, vb, rtol=0, atol=1e-9, err_msg=where)
+    assert [(i.kind, i.detail) for i in ia] == [(i.kind, i.detail) for i in ib], where
+    # (amounts to 1e-9, or relatively to 1e-12 for absurd commands: math.hypot in CPython
+    # and in numba (libm) may differ in the last bit)
+    np.testing.assert_allclose([i.amount for i in ia], [i.amount for i in ib], rtol=1e-12,
+                               atol=1e-9, err_msg=where)
+
+
+# ----------------------------------------------------------------- random single calls
+coord = st.floats(-40.0, 40.0)
+vel = st.tuples(st.floats(-6.0, 6.0), st.floats(-6.0, 6.0), st.floats(-3.0, 3.0))
+adversarial = st.one_of(st.floats(-15.0, 15.0), st.sampled_from([0.0, 1e6, -1e300, 1e300]))
+teammate = st.tuples(st.tuples(st.floats(-6.0, 6.0), st.floats(-6.0, 6.0),
+                               st.floats(-3.0, 3.0)),  # offset from own position
+                     vel, st.floats(-0.5, 3.0), st.integers(0, 5))
+person_st = st.one_of(st.none(), st.tuples(
+    st.tuples(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0), st.floats(-3.0, 1.0)), vel,
+    st.floats(0.0, 1.5), st.sampled_from([math.nan, 0.0, 0.1, 0.3, math.inf])))
+
+
+@st.composite
+def calls(draw):
+    """One filter input: the own state inside or near the fence (a fraction of the time
+    exactly on a teammate, or pressed against an edge), teammates around it, a person."""
+    p = (draw(coord), draw(coord), draw(st.floats(-1.0, 16.0)))
+    mates = []
+    for off, v, age, i in draw(st.lists(teammate, max_size=4)):
+        if draw(st.integers(0, 9)) == 0:
+            off = (0.0, 0.0, 0.0)  # coincident (the split by id)
+        mates.append((DroneState(0.0, i, (p[0] + off[0], p[1] + off[1], p[2] + off[2]), v),
+                      age))
+    person = draw(person_st)
+    if person is not None:
+        off, v, age, std = person
+        person = PersonEstimate(1.0 - age, (p[0] + off[0], p[1] + off[1], p[2] + off[2] - 1.0),
+                                v, 0.0, std)
+    own = DroneState(1.0, draw(st.integers(0, 5)), p, draw(vel), draw(st.floats(-4.0, 4.0)))
+    cmd = VelocityCommand(1.0, (draw(adversarial), draw(adversarial), draw(adversarial)),
+                          draw(st.floats(-5.0, 5.0)))
+    return own, cmd, mates, person
+
+
+@DIFF
+@given(fence=st.one_of(st.none(), fences()), cfg=st.sampled_from([CFG, NOPF]),
+       inputs=st.lists(calls(), min_size=1, max_size=8))
+def test_compiled_filter_equals_the_python_filter(fence, cfg, inputs):
+    c, p = pair(cfg, fence)
+    for own, cmd, mates, person in inputs:
+        assert_same(c.filter(1.0, own, cmd, mates, person),
+                    p.filter(1.0, own, cmd, mates, person), f"{own} {cmd} {mates} {person}")
+    assert c.invalid_count == p.invalid_count
+
+
+anyf = st.floats(allow_nan=True, allow_infinity=True, width=64)
+vec = st.tuples(anyf, anyf, anyf)
+
+
+BAD_PAIR = pair(CFG, Geofence(inclusion_polygons=(((-50, -50), (50, -50), (50, 50), (-50, 50)),),
+                              max_alt_m=30.0))
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(pos=vec, v=vec, yaw=anyf, c=vec, w=anyf, now=anyf, mp=vec, age=anyf, pp=vec, std=anyf,
+       with_person=st.booleans())
+def test_bad_input_gives_the_same_hold_in_both(pos, v, yaw, c, w, now, mp, age, pp, std,
+                                               with_person):
+    fc, fp = BAD_PAIR
+    fc.invalid_count = fp.invalid_count = 0
+    person = PersonEstimate(0.0, pp, position_std_m=std) if with_person else None
+    args = (now, DroneState(0.0, 0, pos, v, yaw), VelocityCommand(0.0, c, w),
+            [(DroneState(0.0, 1, mp), age)], person)
+    assert_same(fc.filter(*args), fp.filter(*args), str(args))
+    assert fc.invalid_count == fp.invalid_count
+
+
+@pytest.mark.parametrize("bad", [
+    None, "state", (1.0, 2.0), {"x": 1},
+])
+def test_malformed_objects_give_the_same_hold(bad):
+    fc, fp = pair(CFG, None)
+    own = DroneState(0.0, 0, (0.0, 0.0, 5.0))
+    cmd = VelocityCommand(0.0, (1.0, 0.0, 0.0), 0.0)
+    for args in ((0.0, bad, cmd, [], None), (0.0, own, bad, [], None),
+                 (0.0, own, cmd, [bad], None), (0.0, own, cmd, [(bad, 0.1)], None),
+                 (0.0, own, cmd, [], bad if bad is not None else 3)):
+        (a, ia), (b, ib) = fc.filter(*args), fp.filter(*args)
+        assert a == b and ia == ib and ia[0].kind == "invalid_input"
+    assert fc.invalid_count == fp.invalid_count == 5
+
+
+# ----------------------------------------------------------------- closed loop
+@pytest.fixture
+def reached(monkeypatch):
+    """Counts of the reference's rare paths taken (escape planes, the active-set solve,
+    the exact projection): the differential tests below must reach them."""
+    counts = {"escape": 0, "kkt": 0, "exact": 0}
+    orig_m = SafetyFilter._escape_plane
+
+    def escape(self, *a):
+        counts["escape"] += 1
+        return orig_m(self, *a)
+
+    monkeypatch.setattr(SafetyFilter, "_escape_plane", escape)
+    for name, key in (("_kkt", "kkt"), ("_exact_projection", "exact")):
+        orig_f = getattr(filter_mod, name)
+
+        def counted(*a, _o=orig_f, _k=key):
+            counts[_k] += 1
+            return _o(*a)
+
+        monkeypatch.setattr(filter_mod, name, counted)
+    return counts
+
+
+class Both:
+    """A filter that runs the compiled and the Python filter on every call and checks that
+    they agree (it flies the compiled one's command)."""
+
+    def __init__(self, cfg, fence):
+        self.c, self.p = pair(cfg, fence)
+        self.backend = "compiled"
+        self.n = 0
+
+    def filter(self, now, own, cmd, mates, person):
+        a = self.c.filter(now, own, cmd, mates, person)
+        assert_same(a, self.p.filter(now, own, cmd, mates, person),
+                    f"call {self.n}: {now} {own} {cmd} {mates} {person}")
+        self.n += 1
+        return a
+
+
+def test_closed_loop_bench_episodes_agree_call_by_call(reached):
+    rng = np.random.default_rng(7)
+    eps = [make_episode(rng, CFG, 3) for _ in range(6)]
+    assert all(ep.filt.backend == "compiled" for ep in eps)
+    for ep in eps:
+        ep.filt = Both(CFG, ep.fence)
+    r = run_batch(eps, 100, CFG, np.random.default_rng(8), time_calls=False)
+    assert sum(ep.filt.n for ep in eps) == 6 * 3 * 100
+    ivs = r["interventions"]
+    for kind in ("fence", "altitude", "separation", "person_keepout", "potential_field",
+                 "accel_shaping", "speed_xy", "speed_z", "yaw_rate"):
+        assert ivs.get(kind, 0) > 0, kind
+    assert reached["kkt"] > 0
+
+
+@pytest.mark.parametrize("speed", [1.4, 3.0])
+def test_pinned_at_the_fence_reaches_escape_planes_and_agrees(reached, speed):
+    # test_safety_props' head-on case: the person walks at a drone held against a wall
+    # (escape planes, conflicts, the infeasible priority order)
+    fence = Geofence(inclusion_polygons=(((-10, -10), (10, -10), (10, 10), (-10, 10)),),
+                     min_alt_m=1.0, max_alt_m=8.0)
+    v = np.array([speed, 0.0, 0.0])
+    p0 = np.array([9.4 - 4.0 * speed, 0.0, 0.93])
+    f = Both(CFG, fence)
+    fly([f], [(9.4, 0.0, 1.35)], lambda *_: (8.0, 0.0, -2.0, 0.0), 60,
+        person=lambda k: (p0 + v * k * T, v), person_sigma=0.3)
+    assert f.n == 60
+    assert reached["escape"] > 0 and reached["kkt"] + reached["exact"] > 0
+
+
+def test_infeasible_ticks_agree(reached):
+    # cornered: the person (assumed to close at 3 m/s) pins the drone in a fence corner
+    fence = Geofence(inclusion_polygons=(((-10, -10), (10, -10), (10, 10), (-10, 10)),),
+                     min_alt_m=1.0, max_alt_m=3.0)
+    f = Both(NOPF, fence)
+    kinds = set()
+    for k in range(40):
+        d = 2.0 + 0.1 * k
+        person = PersonEstimate(0.0, (9.0 - d, 9.0 - d, 0.93), (1.0, 1.0, 0.0), 0.0, 0.3)
+        out, ivs = f.filter(0.1 * k, DroneState(0.0, 0, (9.3, 9.3, 1.4), (0.5, 0.5, 0.0)),
+                            VelocityCommand(0.0, (5.0, 5.0, -2.0), 0.0), [], person)
+        kinds |= {iv.kind for iv in ivs}
+    assert "infeasible" in kinds and reached["exact"] > 0
+
+
+# ----------------------------------------------------------------- construction
+def test_more_teammates_than_preallocated_grow_the_buffers():
+    fc, fp = pair(NOPF, None)
+    k = filter_mod._TEAMMATES_PREALLOCATED + 5
+    rng = np.random.default_rng(3)
+    own = DroneState(0.0, 0, (0.0, 0.0, 5.0), (1.0, 0.0, 0.0))
+    mates = [(DroneState(0.0, i + 1, tuple(rng.uniform(-3, 3, 3) + (0, 0, 5)),
+                         tuple(rng.uniform(-2, 2, 3))), 0.1 * (i % 3)) for i in range(k)]
+    cmd = VelocityCommand(0.0, (4.0, 1.0, 0.0), 0.0)
+    a, b = fc.filter(0.0, own, cmd, mates, None), fp.filter(0.0, own, cmd, mates, None)
+    assert_same(a, b)
+    assert sum(iv.kind.startswith("separation") for iv in a[1]) > 0
+    assert fc._cap >= k  # grown, not fallen back
+    assert fc.backend == "compiled"
+
+
+def test_the_kernel_is_compiled_at_construction_not_in_the_first_tick():
+    from aircap.safety import kernel
+
+    f = SafetyFilter(CFG, None)
+    assert f.backend == "compiled"
+    sigs = list(kernel.filter_kernel.signatures)
+    assert len(sigs) == 1  # compiled (or loaded from the cache) by __init__'s warm-up
+    f.filter(0.0, DroneState(0.0, 0, (0.0, 0.0, 5.0)), VelocityCommand(0.0, (1, 0, 0), 0),
+             [], None)
+    assert list(kernel.filter_kernel.signatures) == sigs  # the tick compiled nothing
+
+
+def test_unknown_backend_is_refused():
+    with pytest.raises(ValueError, match="backend"):
+        SafetyFilter(CFG, None, backend="fast")
+
+
+def test_a_broken_kernel_falls_back_to_python_with_a_warning(monkeypatch, caplog):
+    from aircap.safety import kernel
+
+    def broken(*_a):
+        raise RuntimeError("no kernel today")
+
+    monkeypatch.setattr(kernel, "filter_kernel", broken)
+    with caplog.at_level(logging.WARNING, logger="aircap.safety.filter"):
+        f = SafetyFilter(CFG, None)
+    assert f.backend == "python"
+    assert "no kernel today" in caplog.text and "Python filter" in caplog.text
+    out, ivs = f.filter(0.0, DroneState(0.0, 0, (0.0, 0.0, 5.0)),
+                        VelocityCommand(0.0, (9.0, 0.0, 0.0), 0.0), [], None)
+    assert [iv.kind for iv in ivs] == ["speed_xy", "accel_shaping"] and f.invalid_count == 0
+
+
+def test_numba_missing_falls_back_to_python(monkeypatch, caplog):
+    monkeypatch.setitem(sys.modules, "aircap.safety.kernel", None)  # import fails
+    with caplog.at_level(logging.WARNING, logger="aircap.safety.filter"):
+        f = SafetyFilter(CFG, None)
+    assert f.backend == "python" and "compiled filter unavailable" in caplog.text
