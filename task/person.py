@@ -282,6 +282,20 @@ def _skeleton_loop(position, yaw, phase, speed, height, out):
 _skeleton_kernel = _skeleton_loop
 
 
+@njit(cache=True, inline="always")
+def _mod_two_pi(u, two_pi):
+    """numpy's u % two_pi, bit for bit, without libm's fmod in the common cases: u in
+    [0, 2 pi) is itself; in [2 pi, 4 pi), u - 2 pi is exact (Sterbenz) as fmod is; in
+    [-2 pi, 0), numpy adds 2 pi to fmod(u) = u, the same rounded sum (-0.0 gives +0.0)."""
+    if u >= 0.0 and u < two_pi:
+        return u + 0.0
+    if u >= two_pi and u < 2.0 * two_pi:
+        return u - two_pi
+    if u < 0.0 and u >= -two_pi:
+        return u + two_pi
+    return u % two_pi
+
+
 def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_left, time_s,
                dt, turn_threshold, keep, gait_gain, height, goal_reach, reached):
     """PersonBatch.step without the draws, one pass: fills ``reached`` (N,) and returns its
@@ -306,7 +320,7 @@ def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_le
         dist = math.hypot(dx, dy)
         heading = math.atan2(dy, dx)
         y0 = yaw[i]
-        err = (heading - y0 + np.pi) % two_pi - np.pi
+        err = _mod_two_pi(heading - y0 + np.pi, two_pi) - np.pi
         turning = active and abs(err) > turn_threshold
         walking = active and not turning
         if walking:
@@ -315,7 +329,7 @@ def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_le
             new_yaw = y0 + err * (1.0 - keep)
         else:
             new_yaw = y0
-        yaw[i] = (new_yaw + np.pi) % two_pi - np.pi
+        yaw[i] = _mod_two_pi(new_yaw + np.pi, two_pi) - np.pi
         step_len = min(speed[i] * dt, dist) if walking else 0.0
         if dist > 1e-12:
             den = max(dist, 1e-12)
@@ -340,7 +354,7 @@ def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_le
         sp = max(g, 0.0)
         stride = min(_STRIDE_AT_REF * math.sqrt(sp / _REF_SPEED), _MAX_STRIDE_FRAC) * height
         rate = two_pi * sp / stride if stride > 1e-9 else 0.0
-        phase[i] = (phase[i] + rate * dt) % two_pi
+        phase[i] = _mod_two_pi(phase[i] + rate * dt, two_pi)
     return n_reached
 
 

@@ -434,3 +434,27 @@ def test_step_kernel_equals_the_numpy_reference(seed, kind):
         # the paths were exercised: turns on the spot, walking and goals reached
         assert turned > 100 and walked > 1000 and a.goals_reached.sum() > 50
     np.testing.assert_array_equal(a.joints(), b.joints())
+
+
+def test_mod_two_pi_is_numpys_remainder():
+    """The step kernel's u % 2 pi without fmod in the common ranges: numpy's numbers and
+    signs of zero, bit for bit, inside and outside those ranges."""
+    from numba import njit
+
+    from aircap.task.person import _mod_two_pi
+
+    @njit
+    def mod(u, out):
+        for i in range(u.shape[0]):
+            out[i] = _mod_two_pi(u[i], 2.0 * np.pi)
+
+    tp = 2.0 * np.pi
+    edges = [0.0, -0.0, tp, -tp, 2 * tp, np.nextafter(tp, 0), np.nextafter(2 * tp, 0),
+             -np.nextafter(tp, 0), np.nextafter(-tp, -10), np.nan, np.inf, -np.inf, 1e300]
+    u = np.concatenate([np.random.default_rng(0).uniform(-30, 30, 100_000), edges])
+    out = np.empty_like(u)
+    mod(u, out)
+    with np.errstate(invalid="ignore"):
+        ref = u % tp
+    np.testing.assert_array_equal(out, ref)
+    np.testing.assert_array_equal(np.signbit(out), np.signbit(ref))
