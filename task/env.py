@@ -489,40 +489,39 @@ class BatchedMocapEnv:
                     e = mo.scene_errors_reference(mcfg, cam, joints, cam_pos, r_wc, pyaw,
                                                   self._noise, need_single, need_tri, need_mv,
                                                   self._weights)
+                score = self._score
                 if need_single:
                     if "spin" in names:
-                        terms["spin"] = rw.tanh_score(e["sv_dj"], rc.c_spin)
+                        terms["spin"] = score(e["sv_dj"], rc.c_spin)
                     if "wspin" in names:
-                        terms["wspin"] = rw.tanh_score(e["sv_dw"], rc.c_spin)
+                        terms["wspin"] = score(e["sv_dw"], rc.c_spin)
                     if k == 1:
                         mpe = e["sv_dj"][:, 0].copy()
                 if need_tri:
-                    terms["triangulation"] = np.repeat(
-                        rw.tanh_score(e["tri_dj"][:, None], rc.c_triag), k, 1)
+                    terms["triangulation"] = score(e["tri_dj"][:, None], rc.c_triag)
                 if need_mv:
                     if "multiview" in names:
-                        terms["multiview"] = np.repeat(
-                            rw.tanh_score(e["mv_dw"][:, None], rc.c_multiview), k, 1)
+                        terms["multiview"] = score(e["mv_dw"][:, None], rc.c_multiview)
                     mpe = e["mv_dj"].copy()
             elif need_single:
                 est, valid = mo.single_view_estimate(mcfg, cam, joints, cam_pos, r_wc, pyaw, rng)
                 d_j, d_w = self._joint_errors(est, valid, joints)
                 if "spin" in names:
-                    terms["spin"] = rw.tanh_score(d_j, rc.c_spin)
+                    terms["spin"] = self._score(d_j, rc.c_spin)
                 if "wspin" in names:
-                    terms["wspin"] = rw.tanh_score(d_w, rc.c_spin)
+                    terms["wspin"] = self._score(d_w, rc.c_spin)
                 if k == 1:
                     mpe = d_j[:, 0]
             if need_tri and not fused:
                 uv2, vis2 = mo.detect_2d(mcfg, cam, joints, cam_pos, r_wc, pyaw, rng)
                 est, valid = mo.triangulate(cam, uv2, vis2, cam_pos, r_wc)
                 d_t, _ = self._joint_errors(est[:, None], valid[:, None], joints)
-                terms["triangulation"] = np.repeat(rw.tanh_score(d_t, rc.c_triag), k, 1)
+                terms["triangulation"] = self._score(d_t, rc.c_triag)
             if need_mv and not fused:
                 est, valid = mo.multiview_estimate(mcfg, cam, joints, cam_pos, r_wc, pyaw, rng)
                 d_j, d_w = self._joint_errors(est[:, None], valid[:, None], joints)
                 if "multiview" in names:
-                    terms["multiview"] = np.repeat(rw.tanh_score(d_w, rc.c_multiview), k, 1)
+                    terms["multiview"] = self._score(d_w, rc.c_multiview)
                 mpe = d_j[:, 0]
 
         for name, w in rc.terms:
@@ -539,6 +538,16 @@ class BatchedMocapEnv:
         crash = (sep < cfg.crash_distance_m) | (person_dist < cfg.crash_distance_m)
         self.last_metrics["crash"] = crash  # (N,)
         return total.reshape(-1), crash
+
+    def _score(self, err, c):
+        """``rewards.tanh_score`` of err (N, K) or (N, 1) as (N, K): a scene's error is
+        every drone's term."""
+        out = np.empty((self.num_scenes, self.num_drones))
+        if self.use_kernels:
+            kern.tanh_scores(np.ascontiguousarray(err, dtype=np.float64), float(c), out)
+        else:
+            out[:] = rw.tanh_score(err, c)
+        return out
 
     def _joint_errors(self, est, valid, truth):
         """(d_J, d_W) (N, K') of estimates (N, K', 14, 3) against truth (N, 14, 3)."""

@@ -567,3 +567,24 @@ def geometry_terms(d_px, horiz, d_h, d_3, prm, do_center, do_col, do_concol, cen
                         if m != k:
                             s += _concol_term(d_3[n, k, m], prm, half_pi, span, pfac)
                     concol[n, k] = s / (k_n - 1)
+
+
+@njit(cache=True, error_model="numpy")  # no ZeroDivisionError check: it blocks SIMD
+def tanh_scores(err, c, out):
+    """``rewards.tanh_score`` (1 - tanh(c e); NaN -> 0) of err (N, M) into out (N, K),
+    M = K (a drone's own error) or M = 1 (a scene's error, repeated to every drone):
+    fastmath's 1 - tanh in a vectorised pass (within ~1e-16 of numpy's; tested)."""
+    n_s, k_n = out.shape
+    m = err.shape[1]
+    of = out.reshape(-1)  # a view (the output arrays are C-contiguous)
+    if m == k_n:
+        ef = err.ravel()
+        for i in range(n_s * k_n):
+            r = fm.one_minus_tanh(c * ef[i])
+            of[i] = r if r == r else 0.0
+    else:
+        for n in range(n_s):
+            r = fm.one_minus_tanh(c * err[n, 0])
+            r = r if r == r else 0.0
+            for k in range(k_n):
+                out[n, k] = r

@@ -288,3 +288,24 @@ def test_commands_face_person():
     kern.commands(a, env.yaw.reshape(-1), env.pos.reshape(-1, 3), env.person.position, 2, True,
                   cfg.face_person_gain, env._high_ext, cmd, ycmd)
     np.testing.assert_allclose(ycmd, env._face_person_rate().reshape(-1), atol=1e-12)
+
+
+def test_tanh_scores_match_rewards():
+    """kern.tanh_scores equals rewards.tanh_score: a drone's own error (N, K) and a scene's
+    error (N, 1) given to every drone; NaN (no estimate) scores 0."""
+    from aircap.task import rewards as rw
+
+    rng = np.random.default_rng(4)
+    n, k = 300, 3
+    err = rng.exponential(0.5, (n, k))
+    err[::9, 1] = np.nan
+    err[::13, 2] = np.inf
+    for e in (err, err[:, :1]):
+        out = np.full((n, k), -5.0)
+        kern.tanh_scores(np.ascontiguousarray(e), 2.5, out)
+        np.testing.assert_allclose(out, np.broadcast_to(rw.tanh_score(e, 2.5), (n, k)),
+                                   rtol=1e-12, atol=1e-15)
+        assert (out >= 0).all() and (out <= 1).all()
+    assert (out[:, 1] == out[:, 0]).all()  # the scene's error repeated
+    kern.tanh_scores(err, 2.5, out)
+    assert (out[::9, 1] == 0.0).all() and (out[::13, 2] == 0.0).all()
