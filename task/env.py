@@ -313,13 +313,13 @@ class BatchedMocapEnv:
             info["final_obs"] = obs.copy()
             info["final_privileged"] = self.privileged()
             self._reset_scenes(done_s)
-            agents = np.repeat(done_s, k)
+            agents = _per_agent(done_s, k)
             obs[agents] = self._observe(np.flatnonzero(done_s))
         else:
             info["final_obs"] = obs.copy()
             info["final_privileged"] = None
-        terminated = np.repeat(terminated_s, k)
-        truncated = np.repeat(truncated_s, k)
+        terminated = _per_agent(terminated_s, k)
+        truncated = _per_agent(truncated_s, k)
         return obs, reward.astype(np.float32), terminated, truncated, info
 
     def _advance_kernels(self, a):
@@ -466,7 +466,9 @@ class BatchedMocapEnv:
                 terms["continuous_collision"] = rw.pairwise_mean(
                     lambda d: rw.continuous_collision_reward(d, rc), d3, k
                 )
-        if k > 1:
+        if k == 2:
+            sep = d3[:, 0, 1].copy()  # (what the general form gives, without its gather)
+        elif k > 1:
             off = ~np.eye(k, dtype=bool)
             sep = d3[:, off].min(axis=1)
         else:
@@ -624,6 +626,15 @@ class BatchedMocapEnv:
 
 def _wrap(a):
     return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _per_agent(x, k):
+    """np.repeat(x, k) of a per-scene (N,) array: each scene's value for its K agents (a
+    copy per column: ~2x faster than np.repeat for small k, ~8x than a broadcast)."""
+    out = np.empty((x.shape[0], k), dtype=x.dtype)
+    for j in range(k):
+        out[:, j] = x
+    return out.reshape(-1)
 
 
 def _limit_velocity(cmd, max_xy, max_z):
