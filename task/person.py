@@ -568,7 +568,9 @@ class PersonBatch:
                           cfg.turn_threshold_rad, keep, gain, float(cfg.height_m),
                           cfg.goal_reach_m, self._reached)
         if nr:
-            reached = self._reached
+            # the few people who reached their goal, by index: one pass over the mask
+            # instead of four boolean indexings (the same elements in the same order)
+            reached = np.flatnonzero(self._reached)
             self.goal[reached] = draw_goals(cfg, self.rng, self.goal[reached])
             self.speed[reached] = draw_speeds(cfg, self.rng, int(nr))
             self.goals_reached[reached] += 1
