@@ -24,6 +24,10 @@ Scheme (the classic Cody-Waite / Cephes one, coefficients derived here, see belo
   made from its bits (two factors, so that subnormal results come out too). ~1 ulp;
   overflow gives inf, underflow 0, NaN NaN. ``one_minus_tanh(y)`` = 2 / (1 + exp(2 y)),
   the rewards' 1 - tanh(c e) (more accurate than 1 - tanh where tanh is near 1).
+- ``arctan2``: the ratio min / max of |x|, |y| in [0, 1]; above tan(pi / 8),
+  atan t = pi / 4 + atan((t - 1) / (t + 1)); atan u = u + u^3 Q(u^2) on |u| <= tan(pi / 8)
+  with Q a degree-10 polynomial (fitted as R below; fit error 5e-17); then the octant.
+  ~2 ulp; numpy's values at zeros (signed) and infinities; NaN NaN.
 - ``arcsin``: |y| <= 1/2: y + y^3 R(y^2); above: pi/2 - 2 asin(sqrt((1 - |y|) / 2)) with
   the same R, a degree-12 polynomial fitted on [0, 1/4] (Chebyshev fit in 200-bit
   arithmetic with mpmath, coefficients rounded to double; fit error 2e-17). |y| > 1 or
@@ -74,6 +78,26 @@ _INV_LN2 = 1.4426950408889634
 _E2, _E3, _E4, _E5 = 1.0 / 2.0, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0
 _E6, _E7, _E8, _E9 = 1.0 / 720.0, 1.0 / 5040.0, 1.0 / 40320.0, 1.0 / 362880.0
 _E10, _E11, _E12, _E13 = 1.0 / 3628800.0, 1.0 / 39916800.0, 1.0 / 479001600.0, 1.0 / 6227020800.0
+
+# (atan(u) - u) / u^3 as a polynomial in z = u^2 on [0, tan(pi / 8)^2], highest first
+(_Q10, _Q9, _Q8, _Q7, _Q6, _Q5, _Q4, _Q3, _Q2, _Q1, _Q0) = (
+    -0.01917688711906226,
+    0.03923165829558719,
+    -0.0508544973794026,
+    0.0585814891280221,
+    -0.06664511447381948,
+    0.07692183190826087,
+    -0.09090904578123903,
+    0.11111111015256361,
+    -0.14285714284666542,
+    0.1999999999999552,
+    -0.3333333333333333,
+)
+_TAN_PI_8 = 0.41421356237309503
+_PIO4_HI = 0.7853981633974483  # fl(pi / 4)
+_PIO4_LO = 3.061616997868383e-17
+_PI_HI = 3.141592653589793  # fl(pi)
+_PI_LO = 1.2246467991473532e-16
 
 # (asin(s) - s) / s^3 as a polynomial in z = s^2 on [0, 1/4], highest degree first
 _ASIN_R = (
@@ -195,3 +219,30 @@ def exp(x):
 def one_minus_tanh(y):
     """1 - tanh y = 2 / (1 + e^(2 y)), ~2 ulp; NaN for NaN (module docstring)."""
     return 2.0 / (1.0 + exp(2.0 * y))
+
+
+@njit(cache=True, inline="always")
+def arctan2(y, x):
+    """atan2(y, x) in [-pi, pi], ~2 ulp; numpy's values for signed zeros and infinities,
+    NaN for NaN (module docstring)."""
+    ax = abs(x)
+    ay = abs(y)
+    swap = ay > ax
+    num = ax if swap else ay
+    den = ay if swap else ax
+    t = num / den if den > 0.0 else 0.0  # (0, 0): 0
+    t = 1.0 if (ax == ay and den > 0.0) else t  # (inf, inf): 1, not NaN
+    big = t > _TAN_PI_8
+    u = (t - 1.0) / (t + 1.0) if big else t
+    z = u * u
+    q = _Q6 + z * (_Q7 + z * (_Q8 + z * (_Q9 + z * _Q10)))
+    q = _Q0 + z * (_Q1 + z * (_Q2 + z * (_Q3 + z * (_Q4 + z * (_Q5 + z * q)))))
+    a = u + u * z * q
+    a = _PIO4_HI + (a + _PIO4_LO) if big else a  # atan t, in [0, pi / 4]
+    # the octant: c + a or c - a, with c = 0, pi / 2 or pi in two parts (c_hi + c_lo)
+    neg_x = math.copysign(1.0, x) < 0.0
+    c_hi = (_PIO2_HI if swap else _PI_HI) if neg_x else (_PIO2_HI if swap else 0.0)
+    c_lo = (_PIO2_LO if swap else _PI_LO) if neg_x else (_PIO2_LO if swap else 0.0)
+    a = -a if (swap != neg_x) else a
+    a = ((c_hi + a) + c_lo) * math.copysign(1.0, y)
+    return a if (x == x and y == y) else x + y

@@ -127,8 +127,8 @@ def test_arcsin_error_in_ulp():
 
 
 def test_loops_compile_to_simd():
-    """The point of the module: a loop over sincos / arcsin / exp has no libm call left
-    and runs on 256-bit registers (where the CPU has AVX2, as numba targets the host)."""
+    """The point of the module: a loop over sincos / arcsin / exp / arctan2 has no libm call
+    left and runs on 256-bit registers (where the CPU has AVX2, as numba targets the host)."""
     import llvmlite.binding as ll
 
     if "avx2" not in ll.get_host_cpu_features().flatten():
@@ -138,13 +138,14 @@ def test_loops_compile_to_simd():
         (_sincos_loop, (x, x.copy(), x.copy())),
         (_arcsin_loop, (x, x.copy())),
         (_exp_loop, (x, x.copy(), x.copy())),
+        (_atan2_loop, (x, x.copy(), x.copy())),
     ):
         fresh = njit(fn.py_func, error_model="numpy")  # (no assembly for cached code)
         fresh(*args)
         asm = fresh.inspect_asm(fresh.signatures[0])
         assert re.search(r"vmulpd\s+[^\n]*%ymm", asm), fn.__name__
         # numba calls libm through a loaded address: movabsq $sin, %reg; callq *%reg
-        assert not re.search(r"\$(sin|cos|asin|sincos|exp|tanh)\b", asm), fn.__name__
+        assert not re.search(r"\$(sin|cos|asin|sincos|exp|tanh|atan2)\b", asm), fn.__name__
 
 
 @njit(cache=True, error_model="numpy")
@@ -186,3 +187,41 @@ def test_exp_and_one_minus_tanh():
     assert np.isnan(e[4]) and e[5] == np.inf and e[6] == 0.0 and _ulps(e[7], np.e) <= 1.0
     np.testing.assert_array_equal(t[[0, 1, 2, 3]], [1.0, 1.0, 0.0, 2.0])
     assert np.isnan(t[4])
+
+
+@njit(cache=True, error_model="numpy")
+def _atan2_loop(y, x, out):
+    for i in range(x.shape[0]):
+        out[i] = fm.arctan2(y[i], x[i])
+
+
+def _atan2(y, x):
+    y, x = np.broadcast_arrays(np.asarray(y, dtype=np.float64), np.asarray(x, dtype=np.float64))
+    y, x = np.ascontiguousarray(y.ravel()), np.ascontiguousarray(x.ravel())
+    out = np.empty_like(x)
+    _atan2_loop(y, x, out)
+    return out
+
+
+def test_arctan2_error_and_special_values():
+    rng = np.random.default_rng(5)
+    ang = np.linspace(-np.pi, np.pi, 100_001)
+    y = np.concatenate([rng.normal(0, 10, 100_000), np.sin(ang), rng.uniform(-1e-3, 1e-3, 1000)])
+    x = np.concatenate([rng.normal(0, 10, 100_000), np.cos(ang), rng.uniform(-1e3, 1e3, 1000)])
+    a = _atan2(y, x)
+    ref = np.arctan2(y, x)
+    assert _ulps(a, ref).max() <= 3.0  # numpy's is itself ~1 ulp
+    assert (a == ref).mean() > 0.6
+    np.testing.assert_array_equal(_atan2(-y, x), -a)  # odd in y, bit for bit
+    assert (np.abs(a) <= np.pi).all()
+    # zeros (signed), infinities: numpy's values bit for bit; NaN: NaN
+    sp = np.array([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, 1e-300, 5e-324])
+    ys, xs = np.meshgrid(sp, sp)
+    a = _atan2(ys, xs)
+    ref = np.arctan2(ys.ravel(), xs.ravel())
+    exact = (np.abs(ys.ravel()) == np.abs(xs.ravel())) | (ys.ravel() == 0) | (xs.ravel() == 0)
+    exact |= np.isinf(ys.ravel()) | np.isinf(xs.ravel())
+    np.testing.assert_array_equal(a[exact], ref[exact])
+    np.testing.assert_array_equal(np.signbit(a[exact]), np.signbit(ref[exact]))
+    assert _ulps(a, ref).max() <= 3.0
+    assert np.isnan(_atan2([np.nan, 1.0, np.nan], [1.0, np.nan, np.nan])).all()
