@@ -284,81 +284,103 @@ _skeleton_kernel = _skeleton_loop
 
 @njit(cache=True, inline="always")
 def _mod_two_pi(u, two_pi):
-    """numpy's u % two_pi, bit for bit, without libm's fmod in the common cases: u in
-    [0, 2 pi) is itself; in [2 pi, 4 pi), u - 2 pi is exact (Sterbenz) as fmod is; in
-    [-2 pi, 0), numpy adds 2 pi to fmod(u) = u, the same rounded sum (-0.0 gives +0.0)."""
-    if u >= 0.0 and u < two_pi:
-        return u + 0.0
-    if u >= two_pi and u < 2.0 * two_pi:
-        return u - two_pi
-    if u < 0.0 and u >= -two_pi:
-        return u + two_pi
-    return u % two_pi
+    """numpy's u % two_pi, branch-free (selects: no libm fmod, so the step loop is
+    vectorised). Bit for bit numpy's for u in [-2 pi, 4 pi), where the kernel's arguments
+    lie (a wrapped yaw or phase plus less than a turn): u in [0, 2 pi) is itself, in
+    [2 pi, 4 pi) u - 2 pi is exact (Sterbenz) as fmod is, in [-2 pi, 0) numpy adds 2 pi
+    to fmod(u) = u, the same rounded sum (-0.0 gives +0.0). Beyond, u - 2 pi floor(u / 2
+    pi), equal to rounding while |u| is moderate; NaN and inf give NaN."""
+    rf = u - two_pi * np.floor(u / two_pi)
+    rf = rf - two_pi if rf >= two_pi else rf
+    rf = rf + two_pi if rf < 0.0 else rf
+    r = u + two_pi if (u < 0.0 and u >= -two_pi) else rf
+    r = u - two_pi if (u >= two_pi and u < 2.0 * two_pi) else r
+    return u + 0.0 if (u >= 0.0 and u < two_pi) else r
 
 
+_STEP_BLOCK = 256  # people per block of the step loop (its work rows stay in L1)
+
+
+@njit(cache=True, error_model="numpy")  # no ZeroDivisionError check: it blocks SIMD
 def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_left, time_s,
                dt, turn_threshold, keep, gait_gain, height, goal_reach, reached):
     """PersonBatch.step without the draws, one pass: fills ``reached`` (N,) and returns its
     count; the caller draws the new goals and speeds in numpy (the same stream as before).
 
     The same operations in the same order as PersonBatch._step_numpy (the reference),
-    hence the same numbers bit for bit (tests/test_person.py): math.hypot / math.atan2 /
-    math.sqrt are the libm calls numpy makes, and % on floats has numpy's remainder sign.
+    except that the distances are sqrt(dx^2 + dy^2) instead of libm's hypot and the
+    heading is fastmath.arctan2 (both within a few ulp): a block of people is copied
+    into rows and stepped in a branch-free loop that the compiler vectorises (the libm
+    calls cost ~4x more and blocked SIMD). tests/test_person.py compares single steps
+    with the reference from the same state.
     """
     two_pi = 2.0 * np.pi
     n_reached = 0
-    for i in range(position.shape[0]):
-        time_s[i] += dt
-        velocity[i, 0] = 0.0
-        velocity[i, 1] = 0.0
-        velocity[i, 2] = 0.0
-        standing = stand_left[i] > 0.0
-        stand_left[i] = max(stand_left[i] - dt, 0.0)
-        active = not standing
-        dx = goal[i, 0] - position[i, 0]
-        dy = goal[i, 1] - position[i, 1]
-        dist = math.hypot(dx, dy)
-        heading = math.atan2(dy, dx)
-        y0 = yaw[i]
-        err = _mod_two_pi(heading - y0 + np.pi, two_pi) - np.pi
-        turning = active and abs(err) > turn_threshold
-        walking = active and not turning
-        if walking:
-            new_yaw = heading
-        elif turning:
-            new_yaw = y0 + err * (1.0 - keep)
-        else:
-            new_yaw = y0
-        yaw[i] = _mod_two_pi(new_yaw + np.pi, two_pi) - np.pi
-        step_len = min(speed[i] * dt, dist) if walking else 0.0
-        if dist > 1e-12:
+    w = np.empty((13, _STEP_BLOCK))  # one buffer: the loop's only memory (no alias checks)
+    px, py, gx, gy, mxs, mys, hits = w[0], w[1], w[2], w[3], w[4], w[5], w[6]
+    ys, sls, sps, gss, phs, tss = w[7], w[8], w[9], w[10], w[11], w[12]
+    for i0 in range(0, position.shape[0], _STEP_BLOCK):
+        nb = min(_STEP_BLOCK, position.shape[0] - i0)
+        for t in range(nb):
+            i = i0 + t
+            px[t], py[t] = position[i, 0], position[i, 1]
+            gx[t], gy[t] = goal[i, 0], goal[i, 1]
+            ys[t], sls[t], sps[t] = yaw[i], stand_left[i], speed[i]
+            gss[t], phs[t], tss[t] = gait_speed[i], phase[i], time_s[i]
+        for t in range(nb):  # vectorised: selects, no calls
+            tss[t] += dt
+            standing = sls[t] > 0.0
+            sls[t] = max(sls[t] - dt, 0.0)
+            active = not standing
+            dx = gx[t] - px[t]
+            dy = gy[t] - py[t]
+            dist = math.sqrt(dx * dx + dy * dy)
+            heading = fm.arctan2(dy, dx)
+            y0 = ys[t]
+            err = _mod_two_pi(heading - y0 + np.pi, two_pi) - np.pi
+            turning = active and abs(err) > turn_threshold
+            walking = active and not turning
+            new_yaw = y0 + err * (1.0 - keep) if turning else y0
+            new_yaw = heading if walking else new_yaw
+            ys[t] = _mod_two_pi(new_yaw + np.pi, two_pi) - np.pi
+            step_len = min(sps[t] * dt, dist) if walking else 0.0
             den = max(dist, 1e-12)
-            mx = dx / den * step_len
-            my = dy / den * step_len
-        else:
-            mx = 0.0
-            my = 0.0
-        position[i, 0] += mx
-        position[i, 1] += my
-        velocity[i, 0] = mx / dt
-        velocity[i, 1] = my / dt
-        hit = active and math.hypot(goal[i, 0] - position[i, 0],
-                                    goal[i, 1] - position[i, 1]) < goal_reach
-        reached[i] = hit
-        if hit:
-            n_reached += 1
-        # gait: the lagged speed drives the stride and the phase rate (gait_phase_rate)
-        v = step_len / dt
-        g = gait_speed[i] + (v - gait_speed[i]) * gait_gain
-        gait_speed[i] = g
-        sp = max(g, 0.0)
-        stride = min(_STRIDE_AT_REF * math.sqrt(sp / _REF_SPEED), _MAX_STRIDE_FRAC) * height
-        rate = two_pi * sp / stride if stride > 1e-9 else 0.0
-        phase[i] = _mod_two_pi(phase[i] + rate * dt, two_pi)
+            far = dist > 1e-12
+            mx = dx / den * step_len if far else 0.0
+            my = dy / den * step_len if far else 0.0
+            nx = px[t] + mx
+            ny = py[t] + my
+            px[t] = nx
+            py[t] = ny
+            mxs[t] = mx
+            mys[t] = my
+            ex = gx[t] - nx
+            ey = gy[t] - ny
+            hits[t] = 1.0 if (active and math.sqrt(ex * ex + ey * ey) < goal_reach) else 0.0
+            # gait: the lagged speed drives the stride and the phase rate (gait_phase_rate)
+            v = step_len / dt
+            g = gss[t] + (v - gss[t]) * gait_gain
+            gss[t] = g
+            sp = max(g, 0.0)
+            stride = min(_STRIDE_AT_REF * math.sqrt(sp / _REF_SPEED), _MAX_STRIDE_FRAC) * height
+            rate = two_pi * sp / stride if stride > 1e-9 else 0.0
+            phs[t] = _mod_two_pi(phs[t] + rate * dt, two_pi)
+        for t in range(nb):
+            i = i0 + t
+            position[i, 0] = px[t]
+            position[i, 1] = py[t]
+            velocity[i, 0] = mxs[t] / dt
+            velocity[i, 1] = mys[t] / dt
+            velocity[i, 2] = 0.0
+            yaw[i], stand_left[i], gait_speed[i] = ys[t], sls[t], gss[t]
+            phase[i], time_s[i] = phs[t], tss[t]
+            hit = hits[t] != 0.0
+            reached[i] = hit
+            n_reached += 1 if hit else 0
     return n_reached
 
 
-_step_kernel = njit(cache=True)(_step_loop)
+_step_kernel = _step_loop
 
 
 def skeleton_joints_fast(position, yaw, phase, speed, height_m) -> np.ndarray:

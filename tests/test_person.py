@@ -391,12 +391,21 @@ _STATE = ("position", "velocity", "yaw", "goal", "speed", "gait_speed", "phase",
           "goals_reached", "time_s")
 
 
+def _angle_gap(a, b):
+    """|a - b| on the circle."""
+    return np.abs((a - b + np.pi) % (2 * np.pi) - np.pi)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("kind", ["reference", "random_start", "static", "fast_goals"])
 def test_step_kernel_equals_the_numpy_reference(seed, kind):
-    """PersonBatch.step's numba kernel against its plain numpy reference (use_kernel=False):
-    the same state bit for bit and the same draws from the Generator, over hundreds of steps
-    with standing, turning on the spot, walking, goals reached, bad dts and partial resets."""
+    """PersonBatch.step's numba kernel against its plain numpy reference (use_kernel=False),
+    over hundreds of steps with standing, turning on the spot, walking, goals reached, bad
+    dts and partial resets: each step from the same state (the reference's, copied into
+    the kernel's batch: the kernel's sqrt-for-hypot and fastmath.arctan2 differ from
+    numpy's by a few ulp, and such differences would grow over a long rollout), the same
+    state after it to 1e-12 (angles on the circle), the same goals reached and the same
+    draws from the Generator."""
     cfg = {
         "reference": PersonConfig(),
         "random_start": PersonConfig(start="random", stand_time_s=0.3),
@@ -418,11 +427,20 @@ def test_step_kernel_equals_the_numpy_reference(seed, kind):
             mask = r.random(n) < 0.3
             a.reset(mask)
             b.reset(mask)
+        for f in _STATE:
+            getattr(a, f)[:] = getattr(b, f)
         pos0, yaw0 = b.position.copy(), b.yaw.copy()
         a.step(dt)
         b.step(dt)
-        for f in _STATE:
+        for f in ("goal", "speed", "goals_reached", "stand_left_s", "time_s"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{f} step {t}")
+        for f in ("position", "velocity", "gait_speed"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-12,
+                                       err_msg=f"{f} step {t}")
+        for f in ("yaw", "phase"):
+            assert _angle_gap(getattr(a, f), getattr(b, f)).max() <= 1e-12, f"{f} step {t}"
+        assert (np.abs(a.yaw) <= np.pi).all() and (a.phase >= 0).all()
+        assert (a.phase < 2 * np.pi).all()
         still = np.all(b.position == pos0, axis=1)
         turned += int(np.sum(still & (b.yaw != yaw0)))
         walked += int(np.sum(~still))
@@ -433,12 +451,13 @@ def test_step_kernel_equals_the_numpy_reference(seed, kind):
     else:
         # the paths were exercised: turns on the spot, walking and goals reached
         assert turned > 100 and walked > 1000 and a.goals_reached.sum() > 50
-    np.testing.assert_array_equal(a.joints(), b.joints())
+    np.testing.assert_allclose(a.joints(), b.joints(), rtol=0, atol=1e-12)
 
 
 def test_mod_two_pi_is_numpys_remainder():
-    """The step kernel's u % 2 pi without fmod in the common ranges: numpy's numbers and
-    signs of zero, bit for bit, inside and outside those ranges."""
+    """The step kernel's branch-free u % 2 pi: numpy's numbers and signs of zero bit for
+    bit on [-2 pi, 4 pi) (where its arguments lie), numpy's to rounding beyond, NaN for
+    NaN and inf."""
     from numba import njit
 
     from aircap.task.person import _mod_two_pi
@@ -450,11 +469,18 @@ def test_mod_two_pi_is_numpys_remainder():
 
     tp = 2.0 * np.pi
     edges = [0.0, -0.0, tp, -tp, 2 * tp, np.nextafter(tp, 0), np.nextafter(2 * tp, 0),
-             -np.nextafter(tp, 0), np.nextafter(-tp, -10), np.nan, np.inf, -np.inf, 1e300]
-    u = np.concatenate([np.random.default_rng(0).uniform(-30, 30, 100_000), edges])
+             -np.nextafter(tp, 0), np.nextafter(-tp, -10)]
+    rng = np.random.default_rng(0)
+    u = np.concatenate([rng.uniform(-tp, 2 * tp, 100_000), edges])
     out = np.empty_like(u)
     mod(u, out)
-    with np.errstate(invalid="ignore"):
-        ref = u % tp
-    np.testing.assert_array_equal(out, ref)
-    np.testing.assert_array_equal(np.signbit(out), np.signbit(ref))
+    np.testing.assert_array_equal(out, u % tp)
+    np.testing.assert_array_equal(np.signbit(out), np.signbit(u % tp))
+    far = np.concatenate([rng.uniform(-1e3, 1e3, 10_000), [-tp - 1e-9, 2 * tp, 3 * tp]])
+    out = np.empty_like(far)
+    mod(far, out)
+    assert (out >= 0).all() and (out < tp).all()
+    np.testing.assert_allclose(out, far % tp, rtol=0, atol=1e-12)
+    out = np.empty(3)
+    mod(np.array([np.nan, np.inf, -np.inf]), out)
+    assert np.isnan(out).all()
