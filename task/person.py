@@ -524,7 +524,7 @@ class PersonBatch:
         self.time_s = np.zeros(n)
         self.dropped_steps = 0
         # step() through the numba kernel (default) or the plain numpy reference: the same
-        # numbers and the same draws from rng, bit for bit
+        # numbers to rounding (a few ulp per step) and the same draws from rng
         self.use_kernel = bool(use_kernel)
         self._reached = np.zeros(n, dtype=np.bool_)
         self._height = np.full(n, float(cfg.height_m))
@@ -598,7 +598,7 @@ class PersonBatch:
             self.goals_reached[reached] += 1
 
     def _step_numpy(self, dt: float) -> None:
-        """Plain numpy reference of the step kernel (tests/test_person.py checks equality)."""
+        """Plain numpy reference of the step kernel (tests/test_person.py compares them)."""
         cfg = self.cfg
         self.time_s += dt
         self.velocity[:] = 0.0
