@@ -1,4 +1,6 @@
-"""Safety benchmark: same as ``aircap bench safety [--episodes N] [--seed S] [--json]``."""
+"""Safety benchmark: same as ``aircap bench safety [--episodes N] [--seed S] [--json]
+[--backend compiled|python]`` (the compiled filter is the default; ``python``, the
+reference, for the before/after comparison in one sitting)."""
 
 import sys
 
