@@ -209,7 +209,7 @@ def _store_boxed(pos, vel, a, i, x, v, box_lo, box_hi):
     vel[a, i] = v
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # (1 / zc only where zc > 1e-9: no check needed)
 def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
          cam_pos, r_wc, d_px, fully, partly, horiz, person_dist, d_h, d_3, project=True,
          cs=None):
@@ -239,40 +239,48 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
                 cs[n, k, 0] = c
                 cs[n, k, 1] = s
                 cs[n, k, 2] = yaw[n, k]
-            # R_world_body = Rz(yaw) (level flight); R_world_cam = Rz r_bc.
-            for col in range(3):
-                b0, b1, b2 = r_bc[0, col], r_bc[1, col], r_bc[2, col]
-                r_wc[n, k, 0, col] = c * b0 - s * b1
-                r_wc[n, k, 1, col] = s * b0 + c * b1
-                r_wc[n, k, 2, col] = b2
+            # R_world_body = Rz(yaw) (level flight); R_world_cam = Rz r_bc. Kept in locals
+            # for the joint loops (the stores to r_wc may alias the outputs for LLVM, so
+            # reading it back would load 9 numbers per joint)
+            r00 = c * r_bc[0, 0] - s * r_bc[1, 0]
+            r10 = s * r_bc[0, 0] + c * r_bc[1, 0]
+            r20 = r_bc[2, 0]
+            r01 = c * r_bc[0, 1] - s * r_bc[1, 1]
+            r11 = s * r_bc[0, 1] + c * r_bc[1, 1]
+            r21 = r_bc[2, 1]
+            r02 = c * r_bc[0, 2] - s * r_bc[1, 2]
+            r12 = s * r_bc[0, 2] + c * r_bc[1, 2]
+            r22 = r_bc[2, 2]
+            r_wc[n, k, 0, 0], r_wc[n, k, 1, 0], r_wc[n, k, 2, 0] = r00, r10, r20
+            r_wc[n, k, 0, 1], r_wc[n, k, 1, 1], r_wc[n, k, 2, 1] = r01, r11, r21
+            r_wc[n, k, 0, 2], r_wc[n, k, 1, 2], r_wc[n, k, 2, 2] = r02, r12, r22
             ox, oy, oz = offset[0], offset[1], offset[2]
-            cpx = pos[n, k, 0] + (c * ox - s * oy)
-            cpy = pos[n, k, 1] + (s * ox + c * oy)
-            cpz = pos[n, k, 2] + oz
+            px, py, pz = pos[n, k, 0], pos[n, k, 1], pos[n, k, 2]
+            cpx = px + (c * ox - s * oy)
+            cpy = py + (s * ox + c * oy)
+            cpz = pz + oz
             cam_pos[n, k, 0] = cpx
             cam_pos[n, k, 1] = cpy
             cam_pos[n, k, 2] = cpz
+            for j in range(n_j):
+                dx = joints[n, j, 0] - px
+                dy = joints[n, j, 1] - py
+                dz = joints[n, j, 2] - pz
+                dd = dx * dx + dy * dy + dz * dz  # squared; the root is taken once below
+                pd = dd if dd < pd else pd
             u0 = np.inf
             u1 = -np.inf
             v0 = np.inf
             v1 = -np.inf
             behind = False
             n_in = 0
-            for j in range(n_j):
-                dx = joints[n, j, 0] - pos[n, k, 0]
-                dy = joints[n, j, 1] - pos[n, k, 1]
-                dz = joints[n, j, 2] - pos[n, k, 2]
-                dd = dx * dx + dy * dy + dz * dz  # squared; the root is taken once below
-                if dd < pd:
-                    pd = dd
-                if not project:
-                    continue
+            for j in range(n_j if project else 0):
                 qx = joints[n, j, 0] - cpx
                 qy = joints[n, j, 1] - cpy
                 qz = joints[n, j, 2] - cpz
-                xc = r_wc[n, k, 0, 0] * qx + r_wc[n, k, 1, 0] * qy + r_wc[n, k, 2, 0] * qz
-                yc = r_wc[n, k, 0, 1] * qx + r_wc[n, k, 1, 1] * qy + r_wc[n, k, 2, 1] * qz
-                zc = r_wc[n, k, 0, 2] * qx + r_wc[n, k, 1, 2] * qy + r_wc[n, k, 2, 2] * qz
+                xc = r00 * qx + r10 * qy + r20 * qz
+                yc = r01 * qx + r11 * qy + r21 * qz
+                zc = r02 * qx + r12 * qy + r22 * qz
                 if zc > 1e-9:
                     iz = 1.0 / zc
                     u = fx * xc * iz + cx
@@ -281,8 +289,7 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
                     u1 = max(u1, u)
                     v0 = min(v0, v)
                     v1 = max(v1, v)
-                    if u >= 0.0 and u <= w and v >= 0.0 and v <= h:
-                        n_in += 1
+                    n_in += 1 if (u >= 0.0 and u <= w and v >= 0.0 and v <= h) else 0
                 else:
                     behind = True
             if project:
