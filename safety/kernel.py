@@ -8,7 +8,10 @@ test, tests/test_safety_kernel.py, checks the command, the intervention kinds, a
 and details). The reasoning (why each limit keeps the vehicle safe) is in that module's
 docstring; the comments here only say where the layout or the code differs.
 
-One call, four arrays (numba's dispatch costs ~0.1-0.2 us per argument, measured):
+One call, four arrays. (numba's dispatcher costs per argument: an empty kernel took
+0.20 us with one array argument, 0.37 with four, 0.64 with eight, warm, on this 2-core VM;
+SafetyFilter calls the compiled overload's own wrapper, ``entry_point``, which skips the
+type dispatch: 0.09 / 0.18 us, and much less than the dispatcher with cold caches.)
 
 - ``fp`` (float64) and ``ip`` (int64), packed once in SafetyFilter.__init__ by
   :func:`pack_params`: the config's numbers (``P_*``), the fence segments, the exclusion
@@ -22,7 +25,8 @@ One call, four arrays (numba's dispatch costs ~0.1-0.2 us per argument, measured
 
 The return value is the number of interventions, or -1 when the result overflowed
 (absurd but finite inputs): the caller holds then, as the Python filter does. No Python
-objects, no allocation on the common path.
+objects; no array is allocated on the common path (the rare exact-projection and
+active-set paths allocate their few small ones).
 """
 
 from __future__ import annotations
