@@ -19,6 +19,13 @@ writing into preallocated arrays:
 
 Each kernel has a differential test against the plain implementation it replaces
 (``tests/test_env_kernels.py``). No random draws happen here.
+
+Speed (one core): numba calls libm per element for sin / cos / tanh, and a loop with a
+call (or a ZeroDivisionError check, or strided AoS loads) is not vectorised. The hot
+loops therefore take ``aircap.task.fastmath``'s branch-free functions (within 2 ulp of
+libm's; libm beyond their range) and run over contiguous rows: a flat cos / sin pass per
+kernel, integrate's substeps over blocks of drones, geometry_terms drone column by drone
+column, with ``error_model="numpy"`` where a division sits in the loop.
 """
 
 from __future__ import annotations
@@ -224,8 +231,8 @@ def view(joints, pos, yaw, person_pos, r_bc, offset, fx, fy, cx, cy, w, h,
     environment does that when ``mocap.scene_errors`` projects the joints anyway and fills
     them (the same formulas; tests/test_env_kernels.py). ``cs`` (N, K, 3), if given,
     receives (cos, sin, yaw) of each drone: a cache that :func:`commands`, :func:`observe`
-    and :func:`privileged` use wherever the yaw is still the same float (the same numbers,
-    two libm calls per drone fewer in each).
+    and :func:`privileged` use wherever the yaw is still the same float (the same numbers:
+    fastmath's, as theirs).
     """
     n_s, k_n, _ = pos.shape
     n_j = joints.shape[1]
