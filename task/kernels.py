@@ -159,7 +159,7 @@ def integrate(pos, vel, yaw, yaw_rate, cmd, yaw_cmd, step_dt, substeps, vel_tau,
     a2 = amax_xy * amax_xy
     inv_2pi = 1.0 / _TWO_PI
     n_a = pos.shape[0]
-    w = np.empty((12, min(_INT_BLOCK, n_a)))  # (small for a small batch)
+    w = np.empty((12, _INT_BLOCK))  # (a constant shape: LLVM then knows the strides)
     px, py, pz, vx, vy, vz = w[0], w[1], w[2], w[3], w[4], w[5]
     y, yr, cx, cy, cz, cyr = w[6], w[7], w[8], w[9], w[10], w[11]
     for a0 in range(0, n_a, _INT_BLOCK):

@@ -244,7 +244,7 @@ def _skeleton_one_libm(position, yaw, phase, speed, height, out, i):
 @njit(cache=True)
 def _skeleton_loop(position, yaw, phase, speed, height, out):
     m = position.shape[0]
-    w = np.empty((14, min(_SKEL_BLOCK, m)))  # (small for a small batch)
+    w = np.empty((14, _SKEL_BLOCK))  # (a constant shape: LLVM then knows the strides)
     for i0 in range(0, m, _SKEL_BLOCK):
         nb = min(_SKEL_BLOCK, m - i0)
         # 1. the limb angles' sin / cos, person by person: no branch, no call (vectorised)
@@ -316,8 +316,9 @@ def _step_loop(position, velocity, yaw, goal, speed, gait_speed, phase, stand_le
     """
     two_pi = 2.0 * np.pi
     n_reached = 0
-    # one buffer (small for a small batch): the loop's only memory (no alias checks)
-    w = np.empty((13, min(_STEP_BLOCK, position.shape[0])))
+    # one buffer, the loop's only memory (no alias checks), of a constant shape (LLVM then
+    # knows the strides)
+    w = np.empty((13, _STEP_BLOCK))
     px, py, gx, gy, mxs, mys, hits = w[0], w[1], w[2], w[3], w[4], w[5], w[6]
     ys, sls, sps, gss, phs, tss = w[7], w[8], w[9], w[10], w[11], w[12]
     for i0 in range(0, position.shape[0], _STEP_BLOCK):
