@@ -177,6 +177,20 @@ def _rec(out, n, code, amount, a, b):
 
 
 @njit(cache=True, inline="always")
+def _alt_bound(D, bz2, T, vzmax):
+    """The altitude limit's bound on the vertical command for stop-point clearance D (the
+    stopping-distance cap, capped at vzmax), as the Python filter computes it for either
+    limit."""
+    if D >= 0.0:
+        s_, t_ = math.sqrt(bz2 * D), D / T
+        b = -(t_ if t_ < s_ else s_)
+    else:
+        s_, t_ = math.sqrt(-bz2 * D), -D / T
+        b = t_ if t_ < s_ else s_
+    return vzmax if b > vzmax else b
+
+
+@njit(cache=True, inline="always")
 def _con(C, i, nx, ny, nz, b, code, a, lb):
     C[i, 0] = nx
     C[i, 1] = ny
@@ -774,26 +788,10 @@ def filter_kernel(fp, ip, inp, out):
         qz = pz + lag * vz
         bz2 = fp[P_BZ2]
         vzb = fp[P_VZBOUND]
-        D = fp[P_ALT_HI] - qz - alt_m
-        if D >= 0.0:
-            s_, t_ = math.sqrt(bz2 * D), D / T
-            b = -(t_ if t_ < s_ else s_)
-        else:
-            s_, t_ = math.sqrt(-bz2 * D), -D / T
-            b = t_ if t_ < s_ else s_
-        if b > vzmax:
-            b = vzmax
+        b = _alt_bound(fp[P_ALT_HI] - qz - alt_m, bz2, T, vzmax)
         if b > vzb:
             nF = _con(F, nF, 0.0, 0.0, -1.0, b, K_ALT, 0.0, 0.0)
-        D = qz - fp[P_ALT_LO] - alt_m
-        if D >= 0.0:
-            s_, t_ = math.sqrt(bz2 * D), D / T
-            b = -(t_ if t_ < s_ else s_)
-        else:
-            s_, t_ = math.sqrt(-bz2 * D), -D / T
-            b = t_ if t_ < s_ else s_
-        if b > vzmax:
-            b = vzmax
+        b = _alt_bound(qz - fp[P_ALT_LO] - alt_m, bz2, T, vzmax)
         if b > vzb:
             nF = _con(F, nF, 0.0, 0.0, 1.0, b, K_ALT, 1.0, 0.0)
         gnx = ip[I_GNX]
