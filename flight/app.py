@@ -98,6 +98,7 @@ class FlightApp:
         self.fence = fence
         self._fence_given = fence is not None
         self.safety_factory = safety_factory or _default_safety
+        self._safety_parts = None
         self.person_source = person_source
         self.mocap = mocap
         self.say = say
@@ -421,8 +422,16 @@ class FlightApp:
         await self._end(dr, end)
 
     # ------------------------------------------------------------------ tracking
+    def _build_safety(self):
+        """The safety filters and failsafe machines, one per drone: built before any link
+        connects, because the compiled filter's first construction in a fresh install
+        compiles it (~25 s; later ones load numba's cache in ~1 s), which must not stall
+        the loop while a vehicle is connected or taking off."""
+        self._safety_parts = [self.safety_factory(self.cfg, self.fence) for _ in self.drones]
+
     def _build_cores(self):
-        filt_fs = [self.safety_factory(self.cfg, self.fence) for _ in self.drones]
+        filt_fs = self._safety_parts or [self.safety_factory(self.cfg, self.fence)
+                                         for _ in self.drones]
         rt = self.runtime
         for dr, (filt, fsm, fsi) in zip(self.drones, filt_fs):
             dr.core = FlightLoop(
@@ -631,6 +640,7 @@ class FlightApp:
                                            f"feed: {e.strerror} (another aircap fly on the "
                                            f"same port?)") from None
                 self.drones = [Drone(d, self._make_link(d)) for d in self.cfg.drones]
+                self._build_safety()
                 self._open_logs()
                 try:
                     await self._start_swarm()

@@ -286,6 +286,25 @@ def _default_fence_file() -> str:
     return str(p) if p.exists() else ""
 
 
+def _warm_compiled_kernels(warnings: list[str]) -> None:
+    """Compile the safety filter's numba kernel once, here, before the fly processes start.
+
+    In a fresh install numba has no cache yet: each ``aircap fly`` would compile it at
+    start-up (~25 s on this 2-core VM), both at once and next to the SITL, and a drone
+    that is already taking off meanwhile can miss its offboard timeout. Compiled here, the
+    cache is on disk and each process loads it in about a second."""
+    from aircap.safety.config import SafetyConfig
+    from aircap.safety.filter import SafetyFilter
+
+    try:
+        filt = SafetyFilter(SafetyConfig(), None)
+    except Exception as e:  # the fly processes report their own errors
+        warnings.append(f"could not warm the safety filter: {e!r}")
+        return
+    if getattr(filt, "backend", "compiled") != "compiled":
+        warnings.append("the safety filter runs its Python backend (numba unavailable)")
+
+
 def run_demo_sitl(args) -> dict:
     """The SITL path: world here, one `aircap fly` subprocess per drone."""
     import asyncio
@@ -305,6 +324,7 @@ def run_demo_sitl(args) -> dict:
     wc = WorldConfig(vehicles=default_vehicles(n, 0), dynamics="jsbsim", person_seed=args.seed,
                      follow_target_addrs=tuple(("127.0.0.1", 14650 + i) for i in range(n)),
                      follow_target_on_vehicle_links=False)
+    _warm_compiled_kernels(warnings)
     world = SitlWorld(wc)
     logs, cfgs = [], []
     for i in range(n):
