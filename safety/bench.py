@@ -27,6 +27,11 @@ Timings, per drone per tick, in microseconds:
   empty read pair taken the same way (a system call; on a loaded machine its tail is tens
   of microseconds), and under heavy load (see ``load_avg_1min``) the CPU time of the same
   code also grows (shared caches and cores), so quote it with the load.
+- ``reference_us_p50`` / ``reference_us_p99``: a fixed amount of plain arithmetic
+  (``reference_work_us``: ~10 us warm, best of 20) timed the same way among the calls
+  (every 37th): the tail this machine's noise alone gives a constant job of about the
+  filter's size. On the shared 2-core VM a constant 10 us job reads p50 ~18 us and p99
+  ~50 us in this loop, so the filter's p99 there is mostly the machine's.
 - ``filter_wall_us_*``: the wall time of the same calls (includes preemption: what a loop
   on this machine waited, now).
 - ``filter_replay_us_*``: a sample of the recorded calls replayed back to back, best of 3
@@ -55,6 +60,33 @@ from aircap.core.messages import DroneState, PersonEstimate, VelocityCommand
 from aircap.safety.config import SafetyConfig
 from aircap.safety.fence import Geofence
 from aircap.safety.filter import INFEASIBLE, SafetyFilter
+
+
+# A fixed amount of arithmetic, timed in the loop exactly as the filter is (see
+# ``reference_us_*`` in the module docstring): what this machine's noise alone does to
+# the tail of a call of the same size. Plain Python floats, like the filter's wrapper
+# (no numba here: the bench must run where the compiled filter is unavailable).
+def _reference_work(n: int) -> float:
+    x = 0.0
+    for i in range(n):
+        x += (i * 1e-9) ** 0.5
+    return x
+
+
+def _calibrate_reference(target_us: float = 10.0) -> int:
+    """Iterations of _reference_work that take about target_us warm (best of 5)."""
+    n = 200
+    for _ in range(4):
+        best = min(_timed_ns(_reference_work, n) for _ in range(5))
+        n = max(10, int(n * target_us * 1e3 / max(best, 1)))
+    return n
+
+
+def _timed_ns(f, n) -> int:
+    c0 = time.thread_time_ns()
+    f(n)
+    return time.thread_time_ns() - c0
+
 
 ADVERSARIES = ("random", "fence", "teammate", "person")
 
@@ -193,8 +225,9 @@ def make_episode(rng: np.random.Generator, cfg: SafetyConfig, drones: int,
 
 def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.random.Generator,
               person_cfg=None, time_calls: bool = True, dyn=None, filtered: bool = True,
-              record: list | None = None) -> dict:
-    """Fly the episodes together for ``steps`` ticks; return counts and timings."""
+              record: list | None = None, ref_n: int = 0) -> dict:
+    """Fly the episodes together for ``steps`` ticks; return counts and timings
+    (``ref_n``: iterations of the fixed reference work timed among the calls, 0: none)."""
     from aircap.task.dynamics import DynamicsConfig, substep
     from aircap.task.person import PersonBatch, PersonConfig
 
@@ -228,6 +261,7 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
     cpu = time.thread_time_ns  # CPU time of this thread: excludes preemption by other load
     cpu_times = np.zeros_like(times) if times is not None else None
     timer_times: list[int] = []
+    ref_times: list[int] = []
     for k in range(steps):
         now = k * T
         hist.append((pos.copy(), vel.copy(), yaw.copy()))
@@ -288,6 +322,10 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
                             perf()
                             perf()
                             timer_times.append(cpu() - c0)
+                        if ref_n and ncall % 37 == 18:  # the fixed reference, likewise
+                            c0 = cpu()
+                            _reference_work(ref_n)
+                            ref_times.append(cpu() - c0)
                     ncall += 1
                     for iv in ivs:
                         kinds[iv.kind] = kinds.get(iv.kind, 0) + 1
@@ -342,6 +380,7 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
         res["_times_ns"] = times[:ncall]
         res["_cpu_times_ns"] = cpu_times[:ncall]
         res["_timer_ns"] = np.array(timer_times, dtype=np.int64)
+        res["_ref_ns"] = np.array(ref_times, dtype=np.int64)
     return res
 
 
@@ -354,6 +393,8 @@ def run(args) -> int:
     times: list = []
     cpu_times: list = []
     timer_times: list = []
+    ref_times: list = []
+    ref_n = _calibrate_reference() if not args.unfiltered else 0
     done = 0
     b = 0
     bad: list[int] = []
@@ -374,7 +415,7 @@ def run(args) -> int:
         gc.disable()
         try:
             r = run_batch(eps, args.steps, cfg, rng, filtered=not args.unfiltered,
-                          record=recorded if len(recorded) < 20000 else None)
+                          record=recorded if len(recorded) < 20000 else None, ref_n=ref_n)
         finally:
             gc.enable()
         bad.extend(int(done + i) for i in r.pop("_bad_episodes"))
@@ -383,6 +424,9 @@ def run(args) -> int:
         tt = r.pop("_timer_ns", None)
         if tt is not None:
             timer_times.append(tt)
+        rf = r.pop("_ref_ns", None)
+        if rf is not None:
+            ref_times.append(rf)
         if t is not None and len(t):
             times.append(t)
             cpu_times.append(ct)
@@ -419,6 +463,14 @@ def run(args) -> int:
         if len(tt):
             total["timer_cpu_us_p50"] = float(np.percentile(tt, 50))
             total["timer_cpu_us_p99"] = float(np.percentile(tt, 99))
+        rf = np.concatenate(ref_times) / 1000.0 if ref_times else np.zeros(0)
+        if len(rf):
+            # A fixed ~10 us of arithmetic timed the same way among the calls: the tail
+            # this machine gives a constant job of about the filter's size.
+            total["reference_work_us"] = min(_timed_ns(_reference_work, ref_n)
+                                             for _ in range(20)) / 1000.0
+            total["reference_us_p50"] = float(np.percentile(rf, 50))
+            total["reference_us_p99"] = float(np.percentile(rf, 99))
     if recorded:
         # Replay a sample of the recorded calls back to back (same inputs, warm caches,
         # best of 3): the filter's own cost, without the neighbours on a shared machine.

@@ -416,6 +416,10 @@ def test_bench_command_prints_the_figures(capsys):
     assert out["episodes"] == 3 and out["steps"] == 90
     assert out["fence_breaches"] == out["separation_violations"] == 0
     assert out["keepout_violations"] == 0
+    # the fixed reference job, timed the same way: calibrated to ~10 us, measured among
+    # the calls (its in-loop figures can only be above its warm cost, up to rounding)
+    assert 2.0 < out["reference_work_us"] < 100.0
+    assert out["reference_us_p99"] >= out["reference_us_p50"] > 0.0
     assert main(["bench", "safety", "--episodes", "2", "--steps", "30", "--unfiltered"]) == 0
     text = capsys.readouterr().out
     assert "fence_breaches:" in text and "filter_us_p99" not in text
