@@ -177,6 +177,21 @@ def _rec(out, n, code, amount, a, b):
 
 
 @njit(cache=True, inline="always")
+def _speed_limits(ux, uy, uz, vmax, vzmax):
+    """The horizontal and vertical speed limits on a command (no record: the callers
+    record them where the Python filter does)."""
+    sp = math.hypot(ux, uy)
+    if sp > vmax:
+        ux *= vmax / sp
+        uy *= vmax / sp
+    if uz > vzmax:
+        uz = vzmax
+    elif uz < -vzmax:
+        uz = -vzmax
+    return ux, uy, uz
+
+
+@njit(cache=True, inline="always")
 def _alt_bound(D, bz2, T, vzmax):
     """The altitude limit's bound on the vertical command for stop-point clearance D (the
     stopping-distance cap, capped at vzmax), as the Python filter computes it for either
@@ -990,14 +1005,7 @@ def filter_kernel(fp, ip, inp, out):
         uz = vz - rz_
     if shaped > 0.0:
         n = _rec(out, n, K_ACCEL, shaped, 0.0, 0.0)
-    sp = math.hypot(ux, uy)
-    if sp > vmax:
-        ux *= vmax / sp
-        uy *= vmax / sp
-    if uz > vzmax:
-        uz = vzmax
-    elif uz < -vzmax:
-        uz = -vzmax
+    ux, uy, uz = _speed_limits(ux, uy, uz, vmax, vzmax)
 
     if nc > 0:
         cut = False
@@ -1073,14 +1081,7 @@ def _project(C, nc, amounts, sel, ux, uy, uz, vmax, vzmax, passes, out, n):
                 moved = False
                 break
         if it < passes:
-            sp = math.hypot(ux, uy)
-            if sp > vmax:
-                ux *= vmax / sp
-                uy *= vmax / sp
-            if uz > vzmax:
-                uz = vzmax
-            elif uz < -vzmax:
-                uz = -vzmax
+            ux, uy, uz = _speed_limits(ux, uy, uz, vmax, vzmax)
     worst = 0.0
     if moved:
         for i in range(nc):
