@@ -196,12 +196,7 @@ def _alt_bound(D, bz2, T, vzmax):
     """The altitude limit's bound on the vertical command for stop-point clearance D (the
     stopping-distance cap, capped at vzmax), as the Python filter computes it for either
     limit."""
-    if D >= 0.0:
-        s_, t_ = math.sqrt(bz2 * D), D / T
-        b = -(t_ if t_ < s_ else s_)
-    else:
-        s_, t_ = math.sqrt(-bz2 * D), -D / T
-        b = t_ if t_ < s_ else s_
+    b = -_cap(D, bz2, T)
     return vzmax if b > vzmax else b
 
 
@@ -856,12 +851,7 @@ def filter_kernel(fp, ip, inp, out):
                 D = rho + lag * (nx * vx + ny * vy) - fence_m
                 if D > reach:
                     continue
-                if D >= 0.0:
-                    s_, t_ = math.sqrt(bxy2 * D), D / T
-                    b = -(t_ if t_ < s_ else s_)
-                else:
-                    s_, t_ = math.sqrt(-bxy2 * D), -D / T
-                    b = t_ if t_ < s_ else s_
+                b = -_cap(D, bxy2, T)
                 if b > vb_xy:
                     nF = _con(F, nF, nx, ny, 0.0, b, K_FENCE_SEG, float(si), 0.0)
             co = ip[I_CELL_CIRC]
