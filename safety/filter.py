@@ -65,8 +65,9 @@ import logging
 import math
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
+from functools import partial
 from itertools import combinations
+from typing import NamedTuple
 
 import numpy as np
 
@@ -89,29 +90,46 @@ _TILTS = tuple((math.cos(math.radians(a)), math.sin(math.radians(a)))
                for a in (30.0, 60.0, 90.0))
 
 
-@dataclass(frozen=True)
-class Intervention:
+class Intervention(NamedTuple):
     """One change the filter made: which limit (``kind``), by how much (``amount``: m/s for
-    velocity limits, rad/s for yaw rate) and on what (``detail``)."""
+    velocity limits, rad/s for yaw rate) and on what (``detail``).
+
+    Immutable, equal and hashed by value, and equal only to another Intervention (as the
+    frozen dataclass it was). A tuple underneath: the compiled filter builds a tick's
+    records with one C-level ``map`` over ``tuple.__new__``, without a Python-level step per
+    record (measured in the bench loop: the per-record object building was the largest
+    part of a call's tail). Being a tuple, it also unpacks as ``kind, amount, detail``."""
 
     kind: str
     amount: float
     detail: str
 
+    # (False, not NotImplemented, for another class: a plain tuple's reflected == would
+    # compare the fields)
+    def __eq__(self, other):
+        return other.__class__ is Intervention and tuple.__eq__(self, other)
+
+    def __ne__(self, other):
+        return other.__class__ is not Intervention or tuple.__ne__(self, other)
+
+    __hash__ = tuple.__hash__
+
+    def _unordered(self, other):
+        return NotImplemented
+
+    # (no ordering, as the dataclass had none: a plain tuple's would compare field-wise)
+    __lt__ = __le__ = __gt__ = __ge__ = _unordered
+
 
 _new = object.__new__
+_tuple_new = tuple.__new__
+#: Intervention from a (kind, amount, detail) tuple, with no Python frame (map() over it).
+_iv_from = partial(_tuple_new, Intervention)
 
 
 def _iv(kind: str, amount: float, detail: str) -> Intervention:
-    """Build an Intervention without the frozen dataclass __init__ (which goes through
-    object.__setattr__ per field): the filter makes several per tick and this halves their
-    cost (measured). Equal to Intervention(kind, amount, detail) in every respect."""
-    o = _new(Intervention)
-    d = o.__dict__
-    d["kind"] = kind
-    d["amount"] = amount
-    d["detail"] = detail
-    return o
+    """Intervention(kind, amount, detail) without NamedTuple's Python-level __new__."""
+    return _tuple_new(Intervention, (kind, amount, detail))
 
 
 # Intervention kinds (documented, stable: logs and tests use them).
@@ -135,7 +153,7 @@ _D_INFEASIBLE = "limits conflict; the person keep-out core, then the fence won"
 # The compiled path's buffers are sized for this many teammates at first (grown on demand).
 _TEAMMATES_PREALLOCATED = 8
 _PACKERS: dict[int, struct.Struct] = {}  # the call's input layout, per teammate count
-_RECS: dict = {}  # unpackers of n intervention records
+_UNPACKS: dict = {}  # unpackers of the command and n intervention records
 _UNPACK4 = struct.Struct("4d").unpack_from
 _log = logging.getLogger(__name__)
 
@@ -532,24 +550,37 @@ class SafetyFilter:
             self._in_tm, self._tm_w = K.IN_TM, K.TM_W
             self._cap = -1
             self._grow(_TEAMMATES_PREALLOCATED)
-            kinds = [""] * 13
-            fixed: list[str] = [""] * 13  # "": the detail depends on the labels
+            # The kernel returns each record as (id, amount): the Intervention is
+            # (kinds[id], amount, details[id]) (ids: kernel.ID_ALT). Every detail the fence
+            # and the speed limits can give is known here; a teammate's or the person's
+            # (with the state's age) is formatted when the kernel's label table first
+            # holds it (_labels).
+            n_lab = int(self._ip[K.I_ID_LAB])
+            kinds: list = [None] * (n_lab + K.LAB_M)
+            details: list = [None] * (n_lab + K.LAB_M)
             for code, kind, detail in (
                     (K.K_YAW, YAW_RATE, self._d_yaw), (K.K_VXY, SPEED_XY, self._d_vxy),
                     (K.K_VZ, SPEED_Z, self._d_vz), (K.K_POT, POTENTIAL, "repulsive push"),
                     (K.K_BREACH, FENCE_BREACH, _D_BREACH), (K.K_ACCEL, ACCEL, _D_ACCEL),
-                    (K.K_ALT, ALTITUDE, ""), (K.K_FENCE_SEG, FENCE, ""),
-                    (K.K_FENCE_CIRC, FENCE, ""), (K.K_SEP, SEPARATION, ""),
-                    (K.K_SEP_HARD, SEPARATION_HARD, ""), (K.K_PERSON, PERSON, ""),
-                    (K.K_INFEASIBLE, INFEASIBLE, _D_INFEASIBLE)):
+                    (K.K_INFEASIBLE, INFEASIBLE, _D_INFEASIBLE),
+                    (K.ID_ALT, ALTITUDE, "max altitude"),
+                    (K.ID_ALT + 1, ALTITUDE, "min altitude")):
                 kinds[code] = kind
-                fixed[code] = detail
-            self._recs = {float(c): (kinds[c], fixed[c]) for c in range(13)}
-            self._codes = (K.K_ALT, K.K_FENCE_SEG, K.K_FENCE_CIRC, K.K_PERSON)
-            self._seg_labels = tuple(sg[8] for sg in self._segs)
-            self._circ_labels = tuple(f"exclusion circle {k}"
-                                      for k in range(len(self._excl_circles)))
-            self._details: dict = {}
+                details[code] = detail
+            for i, sg in enumerate(self._segs):
+                kinds[K.ID_SEG + i] = FENCE
+                details[K.ID_SEG + i] = sg[8]
+            i0 = int(self._ip[K.I_ID_CIRC])
+            for k in range(len(self._excl_circles)):
+                kinds[i0 + k] = FENCE
+                details[i0 + k] = f"exclusion circle {k}"
+            self._kinds, self._details = kinds, details
+            self._kind_of, self._detail_of = kinds.__getitem__, details.__getitem__
+            self._lab = int(self._ip[K.I_LAB])
+            self._n_lab = n_lab
+            self._lab_kinds = {float(K.K_SEP): SEPARATION, float(K.K_SEP_HARD): SEPARATION_HARD,
+                               float(K.K_PERSON): PERSON}
+            self._ret_flags = (K.RET_NEW_LABELS, K.RET_LABELS_OVERFLOW, K.LAB_M, K.LAB_HDR)
             self._kernel = K.filter_kernel
             self._warm_up()  # compiles, or loads from the cache, and checks one call
             self._kernel = _entry_point(K.filter_kernel)
@@ -589,26 +620,28 @@ class SafetyFilter:
             raise RuntimeError(f"the compiled filter's warm-up call disagrees with the Python "
                                f"filter: {a} {ia} != {b} {ib}")
 
-    def _detail(self, code, a, b) -> str:
-        """The detail string of a record whose detail depends on its labels."""
-        k_alt, k_seg, k_circ, k_person = self._codes
-        if code == k_alt:
-            return "max altitude" if a == 0.0 else "min altitude"
-        if code == k_seg:
-            return self._seg_labels[int(a)]
-        if code == k_circ:
-            return self._circ_labels[int(a)]
-        key = (code, a, b)
-        d = self._details.get(key)
-        if d is None:  # teammate / person: formatted once per (label, age) and reused
-            if code == k_person:
-                d = f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
-            else:
-                d = f"teammate {int(a)} (age {b:.2f} s)"
-            if len(self._details) > 4096:
-                self._details.clear()
-            self._details[key] = d
-        return d
+    def _labels(self, n: int) -> int:
+        """After a kernel call that returned flags with its record count ``n``: format the
+        labels the kernel's table got this call (RET_NEW_LABELS), as _filter_python formats
+        them, into the id tables; or, where the call had more labels than the table has
+        rows (RET_LABELS_OVERFLOW), clear the table and return -2 (the caller runs the
+        Python filter). Returns the record count."""
+        new, overflow, m, hdr = self._ret_flags
+        fp, lab = self._fp, self._lab
+        if n >= overflow:
+            fp[lab] = 0.0
+            return -2
+        cnt, lo, wrapped = (int(x) for x in fp[lab:lab + hdr].tolist())
+        rows = [*range(lo, m), *range(cnt)] if wrapped else range(lo, cnt)
+        kinds, details, lab_kinds, base = self._kinds, self._details, self._lab_kinds, \
+            self._n_lab
+        for r in rows:
+            code, a, b = fp[lab + hdr + 3 * r:lab + hdr + 3 * r + 3].tolist()
+            kind = lab_kinds[code]
+            kinds[base + r] = kind
+            details[base + r] = (f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
+                                 if kind is PERSON else f"teammate {int(a)} (age {b:.2f} s)")
+        return n - new
 
     def filter(self, now: float, own: DroneState, cmd: VelocityCommand,
                teammates: Sequence[tuple[DroneState, float]],
@@ -672,26 +705,27 @@ class SafetyFilter:
             return self._hold(t_out, "malformed input")
         out = self._out
         n = kernel(self._fp, self._ip, self._inp, out)
-        if n < 0:  # absurd (finite but huge) inputs overflowed
+        if n > 0:
+            if n > 0xFFFF:  # (flags: new labels to format, or too many for the table)
+                n = self._labels(n)
+                if n < 0:
+                    return self._filter_python(now, own, cmd, teammates, person)
+            # the command and the n records (id, amount) in one unpack (the ids are small
+            # ints, no new objects), the Interventions built by C-level map/zip
+            un = _UNPACKS.get(n)
+            if un is None:
+                un = _UNPACKS[n] = struct.Struct("4d" + "qd" * n).unpack_from
+            v = un(out)
+            hx, hy, uz, wr = v[:4]
+            ids = v[4::2]
+            ivs = list(map(_iv_from, zip(map(self._kind_of, ids), v[5::2],
+                                         map(self._detail_of, ids))))
+        elif n == 0:
+            hx, hy, uz, wr = _UNPACK4(out)
+            ivs = []
+        else:  # absurd (finite but huge) inputs overflowed
             return self._hold(t_out, "input values out of range")
-        hx, hy, uz, wr = _UNPACK4(out)
-        ivs: list[Intervention] = []
-        if n:
-            rs = _RECS.get(n)
-            if rs is None:
-                rs = _RECS[n] = struct.Struct(f"{4 * n}d").unpack_from
-            it = iter(rs(out, 32))
-            recs = self._recs
-            app = ivs.append
-            for code, amount, a, b in zip(it, it, it, it):
-                kd = recs[code]  # (kind, detail or None), by the float code
-                o = _new(Intervention)  # as _iv, inline: this runs per intervention
-                d = o.__dict__
-                d["kind"] = kd[0]
-                d["amount"] = amount
-                d["detail"] = kd[1] or self._detail(code, a, b)
-                app(o)
-        o = _new(VelocityCommand)  # as _iv: skips the frozen __init__'s __setattr__ calls
+        o = _new(VelocityCommand)  # skips the frozen __init__'s __setattr__ per field
         d = o.__dict__
         d["t_s"] = t_out
         d["velocity_heading_m_s"] = (hx, hy, uz)
@@ -1272,7 +1306,7 @@ class SafetyFilter:
         hx, hy = cy * ux + sy * uy, -sy * ux + cy * uy
         if not _isfinite(hx + hy + uz + wr):  # absurd (finite but huge) inputs overflowed
             return self._hold(t, "input values out of range")
-        o = _new(VelocityCommand)  # as _iv: skips the frozen __init__'s __setattr__ calls
+        o = _new(VelocityCommand)  # skips the frozen __init__'s __setattr__ per field
         d = o.__dict__
         d["t_s"] = t
         d["velocity_heading_m_s"] = (hx, hy, uz)

@@ -16,15 +16,18 @@ type dispatch: 0.09 / 0.18 us, and much less than the dispatcher with cold cache
 - ``fp`` (float64) and ``ip`` (int64), packed once in SafetyFilter.__init__ by
   :func:`pack_params`: the config's numbers (``P_*``), the fence segments, the exclusion
   circles, the grid's cells as CSR arrays (``I_*`` give the offsets), and the edges of
-  the exact inside test;
+  the exact inside test; at fp's end, the label table (the one part the kernel writes:
+  see ``LAB_M``);
 - ``inp`` (float64): the call's inputs (``IN_*``: own state, command, person estimate,
   then ``TM_W`` numbers per teammate), written by the caller;
 - ``out`` (float64): the safe command (heading frame) at 0..3, then ``REC_W`` numbers per
-  intervention (kind code ``K_*``, amount, two label numbers), then the kernel's scratch
-  (its size from :func:`out_size`).
+  intervention (kind code ``K_*``, amount, two label numbers) while the kernel works,
+  rewritten at the end as 2 per intervention (an int64 record id, see ``ID_ALT``, and
+  the amount), then the kernel's scratch (its size from :func:`out_size`).
 
-The return value is the number of interventions, or -1 when the result overflowed
-(absurd but finite inputs): the caller holds then, as the Python filter does. No Python
+The return value is the number of interventions (plus the ``RET_*`` flags), or -1 when
+the result overflowed (absurd but finite inputs): the caller holds then, as the Python
+filter does. No Python
 objects; no array is allocated on the common path (the rare exact-projection and
 active-set paths allocate their few small ones).
 """
@@ -53,8 +56,9 @@ RC_W = 3  # cx, cy, r^2 (inside test circles)
 # ---------------------------------------------------------------- ip: counts and offsets
 (I_HAS_FENCE, I_GNX, I_GNY, I_GOUT, I_HAS_INC, I_FMAX, I_SEG, I_CIRC, I_CELL_FLAG,
  I_CELL_SEG_PTR, I_CELL_SEG, I_CELL_CIRC_PTR, I_CELL_CIRC, I_N_EXC_C, I_EXC_C, I_N_EXC_P,
- I_EXC_P_PTR, I_N_INC_C, I_INC_C, I_N_INC_P, I_INC_P_PTR, I_EDGES) = range(22)
-I_N = 22
+ I_EXC_P_PTR, I_N_INC_C, I_INC_C, I_N_INC_P, I_INC_P_PTR, I_EDGES, I_ID_SEG, I_ID_CIRC,
+ I_ID_LAB, I_LAB) = range(26)
+I_N = 26
 
 # ---------------------------------------------------------------- inp: the call's inputs
 (IN_NOW, IN_PX, IN_PY, IN_PZ, IN_VX, IN_VY, IN_VZ, IN_YAW, IN_HX, IN_HY, IN_HZ, IN_WR,
@@ -68,6 +72,25 @@ REC_W = 4  # kind code, amount, label a, label b
 (K_YAW, K_VXY, K_VZ, K_POT, K_BREACH, K_ACCEL, K_ALT, K_FENCE_SEG, K_FENCE_CIRC, K_SEP,
  K_SEP_HARD, K_PERSON, K_INFEASIBLE) = range(13)
 CON_W = 7  # nx, ny, nz, bound, kind code, label a, label b
+
+# ---------------------------------------------------------------- the records as returned
+# After the arithmetic, each record (code, amount, a, b) is rewritten in place as
+# (record id, amount), the id an int64 in the float64 slot: an index into the caller's
+# tables of (kind, detail) (SafetyFilter builds the Interventions from them in C, with no
+# per-record Python code). Ids: the codes K_YAW .. K_INFEASIBLE whose detail is fixed are
+# their own ids; the altitude limits ID_ALT + (0 max, 1 min); fence segment i
+# ip[I_ID_SEG] + i; exclusion circle k ip[I_ID_CIRC] + k; a teammate's or the person's
+# label (which carries the state's age) ip[I_ID_LAB] + its row in the label table.
+ID_ALT = 13
+ID_SEG = 15
+# The label table, at fp[ip[I_LAB]:]: (count, first row inserted this call or -1, wrapped
+# this call), then LAB_M rows (code, a, b), filled as labels are first seen (the caller
+# formats each once); when full it starts over from row 0.
+LAB_M = 64
+LAB_HDR = 3
+# flags added to the returned record count (see filter_kernel)
+RET_NEW_LABELS = 1 << 20
+RET_LABELS_OVERFLOW = 1 << 21
 
 
 def n_cons_max(fmax: int, nt: int) -> int:
@@ -162,6 +185,11 @@ def pack_params(k, extra, esc_slack, rotations, tilts, grid, segs, fence, inside
         for key in (I_CELL_FLAG, I_CELL_SEG_PTR, I_CELL_SEG, I_CELL_CIRC_PTR, I_CELL_CIRC):
             ii[key] = len(ii)
     ii[I_FMAX] = 2 + fmax_cell
+    ii[I_ID_SEG] = ID_SEG
+    ii[I_ID_CIRC] = ID_SEG + len(segs)
+    ii[I_ID_LAB] = ID_SEG + len(segs) + len(circles)
+    ii[I_LAB] = len(fl)
+    fl += [0.0, -1.0, 0.0] + [0.0] * (3 * LAB_M)
     return np.array(fl, dtype=np.float64), np.array(ii, dtype=np.int64)
 
 
@@ -1015,7 +1043,69 @@ def filter_kernel(fp, ip, inp, out):
     out[1] = hy2
     out[2] = uz
     out[3] = wr
-    return n
+    return _ids(fp, ip, out, n)
+
+
+@njit(cache=True)
+def _label_row(fp, lab, code, a, b):
+    """The label table's row of (code, a, b) (exactly equal, the sign of a zero age too),
+    inserted if new; -1 when this call has already filled every row."""
+    cnt = int(fp[lab])
+    for r in range(cnt):
+        o = lab + LAB_HDR + 3 * r
+        if fp[o] == code and fp[o + 1] == a and fp[o + 2] == b and \
+                math.copysign(1.0, fp[o + 2]) == math.copysign(1.0, b):
+            return r
+    if fp[lab + 1] < 0.0:
+        fp[lab + 1] = cnt  # the first row this call inserts
+    if cnt == LAB_M:
+        if fp[lab + 2] != 0.0:
+            return -1  # (a second wrap within one call: more labels than rows)
+        fp[lab + 2] = 1.0
+        cnt = 0
+    if fp[lab + 2] != 0.0 and cnt >= fp[lab + 1]:
+        return -1  # wrapped onto a row inserted by this call
+    o = lab + LAB_HDR + 3 * cnt
+    fp[o] = code
+    fp[o + 1] = a
+    fp[o + 2] = b
+    fp[lab] = cnt + 1
+    return cnt
+
+
+@njit(cache=True)
+def _ids(fp, ip, out, n):
+    """Rewrite the n records (code, amount, a, b) in place as (id, amount), the id's int64
+    bits in the float64 slot (see ID_ALT). Returns n, plus RET_NEW_LABELS when the label
+    table got new rows (fp[lab + 1] is the first), or RET_LABELS_OVERFLOW when this call
+    has more labels than the table has rows (the caller then runs the Python filter)."""
+    oi = out.view(np.int64)
+    lab = ip[I_LAB]
+    fp[lab + 1] = -1.0
+    fp[lab + 2] = 0.0
+    flags = 0
+    for i in range(n):
+        o = OUT_REC + REC_W * i
+        code = int(out[o])
+        amount = out[o + 1]
+        if code == K_ALT:
+            rid = ID_ALT + int(out[o + 2])
+        elif code == K_FENCE_SEG:
+            rid = ip[I_ID_SEG] + int(out[o + 2])
+        elif code == K_FENCE_CIRC:
+            rid = ip[I_ID_CIRC] + int(out[o + 2])
+        elif code == K_SEP or code == K_SEP_HARD or code == K_PERSON:
+            r = _label_row(fp, lab, out[o], out[o + 2], out[o + 3])
+            if r < 0:
+                return n + RET_LABELS_OVERFLOW
+            rid = ip[I_ID_LAB] + r
+        else:
+            rid = code
+        oi[OUT_REC + 2 * i] = rid
+        out[OUT_REC + 2 * i + 1] = amount
+    if fp[lab + 1] >= 0.0:
+        flags = RET_NEW_LABELS
+    return n + flags
 
 
 @njit(cache=True)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -121,7 +120,36 @@ def test_speed_and_yaw_rate_limits_are_reported():
     assert by["yaw_rate"].amount == pytest.approx(0.5)
     assert all(isinstance(iv, Intervention) for iv in ivs)
     assert Intervention("speed_xy", 3.0, by["speed_xy"].detail) == by["speed_xy"]
-    assert dataclasses.asdict(by["speed_z"])["kind"] == "speed_z"
+    assert by["speed_z"]._asdict() == {"kind": "speed_z", "amount": by["speed_z"].amount,
+                                       "detail": by["speed_z"].detail}
+
+
+def test_interventions_are_values_equal_only_to_interventions():
+    """Intervention is a NamedTuple (built in C by the compiled filter): immutable, equal and
+    hashed by its fields, equal to no plain tuple and unordered, as the frozen dataclass it
+    replaced; the compiled and the Python filter build the same class."""
+    a = Intervention("speed_xy", 3.0, "limit 5.0 m/s")
+    b = Intervention(kind="speed_xy", amount=3.0, detail="limit 5.0 m/s")
+    assert a == b and not (a != b) and hash(a) == hash(b) and len({a, b}) == 1
+    assert a != Intervention("speed_xy", 3.5, "limit 5.0 m/s")
+    assert a != Intervention("speed_z", 3.0, "limit 5.0 m/s")
+    t = ("speed_xy", 3.0, "limit 5.0 m/s")
+    assert a != t and t != a and not a == t and not t == a
+    assert repr(a) == "Intervention(kind='speed_xy', amount=3.0, detail='limit 5.0 m/s')"
+    with pytest.raises(AttributeError):
+        a.kind = "yaw_rate"
+    with pytest.raises(AttributeError):
+        a.extra = 1
+    with pytest.raises(TypeError):
+        _ = a < b
+    assert a.kind == "speed_xy" and a.amount == 3.0 and a.detail == "limit 5.0 m/s"
+    own = state((0, 0, 10), (5.0, 0, 2.0))
+    cmd = VelocityCommand(0.0, (8.0, 0.0, 3.0), -2.0)
+    for backend in ("compiled", "python"):
+        _, ivs = SafetyFilter(NOPF, None, backend=backend).filter(0.0, own, cmd, [], None)
+        assert ivs and all(iv.__class__ is Intervention for iv in ivs), backend
+        (iv,) = (i for i in ivs if i.kind == "speed_xy")
+        assert Intervention("speed_xy", iv.amount, iv.detail) == iv
 
 
 def test_command_is_kept_within_accel_tau_of_the_velocity():

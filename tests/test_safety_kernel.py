@@ -271,3 +271,59 @@ def test_numba_missing_falls_back_to_python(monkeypatch, caplog):
     with caplog.at_level(logging.WARNING, logger="aircap.safety.filter"):
         f = SafetyFilter(CFG, None)
     assert f.backend == "python" and "compiled filter unavailable" in caplog.text
+
+
+# ----------------------------------------------------------------- the records' labels
+def test_labels_with_ever_new_ages_wrap_the_label_table_and_stay_exact():
+    """A teammate's and the person's details carry the state's age: with a new age every
+    call the kernel's label table (kernel.LAB_M rows) fills and starts over, and every
+    detail still equals the Python filter's, negative zero age included."""
+    from aircap.safety import kernel
+
+    fc, fp = pair(NOPF, None)
+    own = DroneState(0.0, 0, (0.0, 0.0, 5.0), (1.0, 0.0, 0.0))
+    cmd = VelocityCommand(0.0, (4.0, 0.0, 0.0), 0.0)
+    labelled = 0
+    details = set()
+    for k in range(3 * kernel.LAB_M):
+        age = 0.003 * max(k - 1, 0)
+        now = -0.0 if k == 0 else 0.0  # the person's age -0.0, then 0.0: "-0.00", "0.00"
+        mates = [(DroneState(0.0, 1, (1.6, 0.1, 5.0), (-1.0, 0.0, 0.0)), age)]
+        person = PersonEstimate(0.0 - age, (2.5, -1.0, 4.0), (0.0, 0.0, 0.0), 0.0, 0.1)
+        a, b = fc.filter(now, own, cmd, mates, person), fp.filter(now, own, cmd, mates, person)
+        details |= {iv.detail for iv in a[1]}
+        assert_same(a, b, f"call {k}")
+        labelled += sum("age" in iv.detail for iv in a[1])
+    assert labelled > 2 * kernel.LAB_M  # the table wrapped (more labels than rows)
+    assert {"person envelope (age -0.00 s)", "person envelope (age 0.00 s)"} <= details
+    assert fc.backend == "compiled" and fc.invalid_count == 0
+
+
+def test_more_labels_in_one_call_than_the_table_holds_is_reported():
+    """The kernel's record rewrite (kernel._ids) on more labelled records than the label
+    table's rows: it says so (RET_LABELS_OVERFLOW; SafetyFilter then runs the Python
+    filter for that call) instead of reusing a row the same call refers to."""
+    from aircap.safety import kernel as K
+
+    fc, _ = pair(NOPF, None)
+    fpa, ipa = fc._fp.copy(), fc._ip.copy()
+    lab = int(ipa[K.I_LAB])
+    fpa[lab] = 0.0
+    def records(n):  # separation records: (code, amount, teammate index, age)
+        out = np.zeros(K.OUT_REC + K.REC_W * n)
+        for i in range(n):
+            out[K.OUT_REC + K.REC_W * i:K.OUT_REC + K.REC_W * (i + 1)] = (K.K_SEP, 0.5, i, 0.1)
+        return out
+
+    n = K.LAB_M + 3
+    assert K._ids(fpa, ipa, records(n), n) == n + K.RET_LABELS_OVERFLOW
+    # within the table's size: ids into the label rows, the amounts kept, new rows flagged
+    fpa[lab] = 0.0
+    m = K.LAB_M - 1
+    out = records(m)
+    r = K._ids(fpa, ipa, out, m)
+    assert r == m + K.RET_NEW_LABELS
+    ids = out[K.OUT_REC:K.OUT_REC + 2 * m].view(np.int64)[0::2]
+    assert list(ids) == [int(ipa[K.I_ID_LAB]) + i for i in range(m)]
+    assert np.all(out[K.OUT_REC + 1:K.OUT_REC + 2 * m:2] == 0.5)
+    assert int(fpa[lab]) == m and int(fpa[lab + 1]) == 0
