@@ -6,10 +6,19 @@ weighted SPIN, i.e. the single-view MoCap model on every drone); K = 2 is networ
 (centering + continuous collision + multi-view MoCap model) with the DLT triangulation
 term of network 2.1 added, so the 2-D detector model and the triangulation run too.
 Each cell runs for about ``--seconds`` after a warm-up step (numba kernels are compiled
-once and cached). Actions are drawn before timing; auto-resets are included.
+once and cached). Auto-resets are included.
+
+Actions (``--actions``): ``random`` (default) draws uniform random actions before timing;
+``orbit`` flies the orbit baseline (aircap.task.baselines), which keeps the person in
+view, with only ``env.step`` timed (the policy runs between the timed calls). The MoCap
+model draws noise only for views whose detector sees the person (aircap.task.mocap,
+_seed_view), so its cost depends on how many do: random actions lose the person after a
+few seconds, a trained policy (and the orbit) keeps it in view. Each row therefore
+reports ``partly_visible_share``, the share of drone-steps with the person at least
+partly in the image over the timed steps; quote it with the figure.
 
     aircap bench env [--json] [--seconds 1.0] [--scenes 1,64,1024,4096] [--drones 1,2]
-                     [--reward full|geometry]
+                     [--reward full|geometry] [--actions random|orbit]
 
 ``--json`` prints ``{"results": [{"scenes": N, "drones": K, "agent_steps_per_s": X, ...}]}``;
 ``agent_steps_per_cpu_s`` divides by this process's CPU time instead of wall time, the
@@ -32,6 +41,10 @@ def add_arguments(parser) -> None:
                         help="full (default): the MoCap model included; geometry: centering "
                              "and collision terms only (the environment without the MoCap "
                              "model, for a breakdown)")
+    parser.add_argument("--actions", choices=("random", "orbit"), default="random",
+                        help="random (default): uniform random actions; orbit: the orbit "
+                             "baseline, which keeps the person in view (only env.step is "
+                             "timed)")
 
 
 def bench_config(k: int, reward: str = "full"):
@@ -52,7 +65,7 @@ def bench_config(k: int, reward: str = "full"):
 
 
 def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int = 100_000,
-            reward: str = "full") -> dict:
+            reward: str = "full", actions: str = "random") -> dict:
     """Time env.step for n scenes x k drones; returns one result row."""
     import numpy as np
 
@@ -60,22 +73,37 @@ def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int 
 
     cfg = bench_config(k, reward)
     env = BatchedMocapEnv(cfg, n, seed)
+    policy = None
+    if actions == "orbit":
+        from aircap.task.baselines import make_baseline
+
+        policy = make_baseline("orbit", cfg)
+    elif actions != "random":
+        raise ValueError(f"actions must be 'random' or 'orbit', not {actions!r}")
     rng = np.random.default_rng(seed)
     pool = [rng.uniform(-1.0, 1.0, (env.num_agents, env.act_dim)) * cfg.action.high
             for _ in range(8)]
-    env.reset()
-    env.step(pool[0])  # warm-up (kernels compiled or loaded from cache)
+    obs = env.reset()
+    act = pool[0] if policy is None else policy(obs)
+    env.step(act)  # warm-up (kernels compiled or loaded from cache)
     steps = 0
-    c0 = time.process_time()
-    t0 = time.perf_counter()
-    deadline = t0 + seconds
+    visible = 0.0
+    dt = 0.0
+    cpu = 0.0
+    deadline = time.perf_counter() + seconds
     while steps < max_steps:
-        env.step(pool[steps % len(pool)])
+        act = pool[steps % len(pool)] if policy is None else policy(obs)
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        obs, _, _, _, info = env.step(act)
+        t1 = time.perf_counter()
+        cpu += time.process_time() - c0
+        dt += t1 - t0
+        visible += float(info["metrics"]["partly_visible"].mean())
         steps += 1
-        if steps >= 3 and time.perf_counter() >= deadline:
+        if steps >= 3 and t1 >= deadline:
             break
-    dt = time.perf_counter() - t0
-    cpu = max(time.process_time() - c0, 1e-9)
+    cpu = max(cpu, 1e-9)
     return {
         "scenes": n,
         "drones": k,
@@ -84,14 +112,17 @@ def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int 
         "agent_steps_per_cpu_s": env.num_agents * steps / cpu,
         "step_ms": 1e3 * dt / steps,
         "steps": steps,
+        "partly_visible_share": visible / steps,
+        "actions": actions,
         "reward_terms": list(cfg.rewards.names),
     }
 
 
 def run_bench(scenes=(1, 64, 1024, 4096), drones=(1, 2), seconds=1.0, seed=0,
-              reward="full") -> dict:
-    results = [measure(n, k, seconds, seed, reward=reward) for k in drones for n in scenes]
-    return {"results": results, "reward": reward}
+              reward="full", actions="random") -> dict:
+    results = [measure(n, k, seconds, seed, reward=reward, actions=actions)
+               for k in drones for n in scenes]
+    return {"results": results, "reward": reward, "actions": actions}
 
 
 def run(args) -> int:
@@ -101,16 +132,18 @@ def run(args) -> int:
         print("aircap bench env: scenes and drones must be >= 1, --seconds > 0")
         return 2
     t0 = time.perf_counter()
-    out = run_bench(scenes, drones, args.seconds, args.seed, args.reward)
+    out = run_bench(scenes, drones, args.seconds, args.seed, args.reward, args.actions)
     out["wall_s"] = time.perf_counter() - t0
     if args.json:
         print(json.dumps(out))
         return 0
     print(f"{'scenes':>7} {'drones':>6} {'agent-steps/s':>14} {'per CPU-s':>12} "
-          f"{'step ms':>9}  reward")
+          f"{'step ms':>9} {'in view':>8}  reward")
     for r in out["results"]:
         print(f"{r['scenes']:>7} {r['drones']:>6} {r['agent_steps_per_s']:>14,.0f} "
-              f"{r['agent_steps_per_cpu_s']:>12,.0f} {r['step_ms']:>9.3f}  "
-              f"{' + '.join(r['reward_terms'])}")
-    print(f"(one process, numba kernels on one core; wall {out['wall_s']:.1f} s)")
+              f"{r['agent_steps_per_cpu_s']:>12,.0f} {r['step_ms']:>9.3f} "
+              f"{r['partly_visible_share']:>8.0%}  {' + '.join(r['reward_terms'])}")
+    print(f"(one process, numba kernels on one core; {out['actions']} actions; in view: "
+          f"drone-steps with the person at least partly in the image; wall "
+          f"{out['wall_s']:.1f} s)")
     return 0

@@ -239,8 +239,9 @@ class BatchedMocapEnv:
         ss = np.random.SeedSequence(seed)
         s_person, s_reset, s_noise = ss.spawn(3)
         self._rng_reset = np.random.Generator(np.random.PCG64(s_reset))
-        # SFC64: the MoCap kernels draw from it inline (mocap._DrawSource), ~4x faster than
-        # through numba's generic Generator calls; the same numbers as numpy's.
+        # The MoCap noise: the fused pass (mocap.scene_errors) takes one key a step from it
+        # and each detected view draws from its own stream; the separate MoCap functions
+        # draw from this SFC64 inline (mocap._DrawSource), the same numbers as numpy's.
         self._rng_noise = np.random.Generator(np.random.SFC64(s_noise))
         if self._trajectory is not None:
             self.person = TrajectoryPerson(self._trajectory, self.num_scenes, self.dt)

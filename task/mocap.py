@@ -930,15 +930,12 @@ def _zig_rest(st, x, idx, rabs):
 
 
 @njit(cache=True, inline="always")
-def _fill_normals(src, rng, st, out, start, count):
-    """out[start:start + count] = standard normals, drawn in order from the source.
+def _sfc_normals(st, out, start, count):
+    """out[start:start + count] = standard normals from the SFC64 state st (in place):
+    numpy's Generator(SFC64).standard_normal() stream.
 
-    The SFC64 state lives in registers for the loop (kept in the array, every store to
-    ``out`` would force a reload on the draws' dependency chain)."""
-    if src != _SRC_SFC64:
-        for i in range(start, start + count):
-            out[i] = rng.standard_normal()
-        return
+    The state lives in registers for the loop (kept in the array, every store to ``out``
+    would force a reload on the draws' dependency chain)."""
     a, b, c, w = st[0], st[1], st[2], st[3]
     for i in range(start, start + count):
         r, a, b, c, w = _sfc_step(a, b, c, w)
@@ -952,17 +949,33 @@ def _fill_normals(src, rng, st, out, start, count):
 
 
 @njit(cache=True, inline="always")
+def _sfc_uniforms(st, out, start, count):
+    """out[start:start + count] = uniforms in [0, 1) from st: numpy's random() stream."""
+    a, b, c, w = st[0], st[1], st[2], st[3]
+    for i in range(start, start + count):
+        r, a, b, c, w = _sfc_step(a, b, c, w)
+        out[i] = np.float64(np.int64(r >> _U11)) * _INV_2_53
+    st[0], st[1], st[2], st[3] = a, b, c, w
+
+
+@njit(cache=True, inline="always")
+def _fill_normals(src, rng, st, out, start, count):
+    """out[start:start + count] = standard normals, drawn in order from the source."""
+    if src != _SRC_SFC64:
+        for i in range(start, start + count):
+            out[i] = rng.standard_normal()
+        return
+    _sfc_normals(st, out, start, count)
+
+
+@njit(cache=True, inline="always")
 def _fill_uniforms(src, rng, st, out, start, count):
     """out[start:start + count] = uniforms in [0, 1) (numpy's random()), in order."""
     if src != _SRC_SFC64:
         for i in range(start, start + count):
             out[i] = rng.random()
         return
-    a, b, c, w = st[0], st[1], st[2], st[3]
-    for i in range(start, start + count):
-        r, a, b, c, w = _sfc_step(a, b, c, w)
-        out[i] = np.float64(np.int64(r >> _U11)) * _INV_2_53
-    st[0], st[1], st[2], st[3] = a, b, c, w
+    _sfc_uniforms(st, out, start, count)
 
 
 @njit(cache=True)
@@ -971,6 +984,64 @@ def _k_sfc_fill(rng, st, out, normal):
         _fill_normals(_SRC_SFC64, rng, st, out, 0, out.size)
     else:
         _fill_uniforms(_SRC_SFC64, rng, st, out, 0, out.size)
+
+
+# --------------------------------------------------------------------------------------
+# Per-view streams of the fused pass (scene_errors, SceneNoise.draw)
+# --------------------------------------------------------------------------------------
+# Each call draws one 64-bit key from its Generator; view v = n K + k of that call then
+# draws from its own SFC64 state: words a, b, c = SplitMix64 (Steele, Lea & Flood 2014:
+# the finaliser of key + i gamma, the golden-ratio Weyl sequence) at counters 3 v + 1 ..
+# 3 v + 3, counter w = 1, then 12 steps, as numpy seeds an SFC64 (so the stream of a view
+# is exactly numpy's Generator(SFC64) with that state: tests/test_mocap.py builds it and
+# compares). Why: a view's numbers no longer depend on how many the views before it drew,
+# so a view that does not see the person (no detection: no term uses its noise) draws
+# nothing. Under random actions most views lose the person after a few seconds; a
+# trained policy keeps it in view, so the saving there is smaller (see task/bench.py).
+# Why hand-written: SplitMix64 is three lines; numpy's SeedSequence costs microseconds a
+# call, far too slow for 8,192 views a step.
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_U30, _U27, _U31 = np.uint64(30), np.uint64(27), np.uint64(31)
+_SRC_KEYED = 3  # (scene_errors / _k_draw_views: per-view streams from a key)
+
+
+@njit(cache=True, inline="always")
+def _splitmix(z):
+    """SplitMix64's output function of the Weyl state z."""
+    z = (z ^ (z >> _U30)) * _MIX1
+    z = (z ^ (z >> _U27)) * _MIX2
+    return z ^ (z >> _U31)
+
+
+@njit(cache=True, inline="always")
+def _seed_view(key, v, st):
+    """st (uint64[4]) = the SFC64 state of view v under ``key`` (see above)."""
+    base = key + np.uint64(3) * np.uint64(v) * _GAMMA
+    st[0] = _splitmix(base + _GAMMA)
+    st[1] = _splitmix(base + np.uint64(2) * _GAMMA)
+    st[2] = _splitmix(base + np.uint64(3) * _GAMMA)
+    st[3] = np.uint64(1)
+    for _ in range(12):
+        _sfc_next(st)
+
+
+@njit(cache=True)
+def _k_view_state(key, v):
+    st = np.zeros(4, dtype=np.uint64)
+    _seed_view(key, v, st)
+    return st
+
+
+def view_stream_state(key: int, view: int) -> np.ndarray:
+    """The SFC64 state (a, b, c, counter) from which view ``view`` of a call keyed ``key``
+    draws (tests; numpy's ``SFC64().state`` layout)."""
+    return _k_view_state(np.uint64(key), int(view))
+
+
+def _draw_key(rng: np.random.Generator) -> np.uint64:
+    """One call's key: one 64-bit draw from ``rng`` (whatever the data)."""
+    return np.uint64(rng.integers(0, 2**64, dtype=np.uint64))
 
 
 class _DrawSource:
@@ -1122,6 +1193,231 @@ def multiview_numpy(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos
     return out, tok | ok
 
 
+# Phase 2 of _k_scene_errors: per scene, each joint's normal equations summed over the
+# views (in view order, as _k_triangulate and _k_fuse sum them), solved, and the error.
+# The joints are the inner loop and every branch a select (a view that does not have the
+# joint adds 0.0), so that LLVM vectorises it (4 joints a ymm register). For two views
+# (the common team) sums, solve and error are one loop that stores only the errors: with
+# the sums stored per joint and view, the compiler cannot rule out that those stores
+# alias the inputs and leaves the loop scalar.
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _dlt_rows(xn, yn, R, n, k):
+    """The two DLT rows a1 = x' omega_3 - omega_1, a2 = y' omega_3 - omega_2 of view k
+    (Prince eq. 14.42) and their right-hand sides a . c."""
+    p0 = xn * R[n, k, 0, 2] - R[n, k, 0, 0]
+    p1 = xn * R[n, k, 1, 2] - R[n, k, 1, 0]
+    p2 = xn * R[n, k, 2, 2] - R[n, k, 2, 0]
+    q0 = yn * R[n, k, 0, 2] - R[n, k, 0, 1]
+    q1 = yn * R[n, k, 1, 2] - R[n, k, 1, 1]
+    q2 = yn * R[n, k, 2, 2] - R[n, k, 2, 1]
+    return p0, p1, p2, q0, q1, q2
+
+
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _solve_error(m00, m01, m02, m11, m12, m22, b0, b1, b2, tj, j):
+    """(|x - truth_j|, det, conditioning) for x the solution of the symmetric system
+    (_k_solve3's cofactors; det 0 gives a non-finite x, which the callers test)."""
+    c00 = m11 * m22 - m12 * m12
+    c01 = m02 * m12 - m01 * m22
+    c02 = m01 * m12 - m02 * m11
+    c11 = m00 * m22 - m02 * m02
+    c12 = m01 * m02 - m00 * m12
+    c22 = m00 * m11 - m01 * m01
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    inv = 1.0 / det
+    x0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv
+    x1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv
+    x2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv
+    tr3 = (m00 + m11 + m22) / 3.0
+    cond = det / max(tr3 * tr3 * tr3, 1e-300)
+    dx = x0 - tj[0, j]
+    dy = x1 - tj[1, j]
+    dz = x2 - tj[2, j]
+    return math.sqrt(dx * dx + dy * dy + dz * dz), det, cond
+
+
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _tri_errors2(t_ok, t_xy, R, cam_pos, n, njp, tj, min_cond, missing, err):
+    """err[j]: joint j's DLT triangulation error from two views (or ``missing``: not in
+    both, conditioning not above ``min_cond``, or not finite), as _k_triangulate."""
+    # (the rotations and positions in locals: the compiler cannot hoist loads that the
+    # stores to err might alias, and calls inside this loop kept it scalar, measured)
+    a00, a01, a02 = R[n, 0, 0, 0], R[n, 0, 0, 1], R[n, 0, 0, 2]
+    a10, a11, a12 = R[n, 0, 1, 0], R[n, 0, 1, 1], R[n, 0, 1, 2]
+    a20, a21, a22 = R[n, 0, 2, 0], R[n, 0, 2, 1], R[n, 0, 2, 2]
+    g00, g01, g02 = R[n, 1, 0, 0], R[n, 1, 0, 1], R[n, 1, 0, 2]
+    g10, g11, g12 = R[n, 1, 1, 0], R[n, 1, 1, 1], R[n, 1, 1, 2]
+    g20, g21, g22 = R[n, 1, 2, 0], R[n, 1, 2, 1], R[n, 1, 2, 2]
+    ac0, ac1, ac2 = cam_pos[n, 0, 0], cam_pos[n, 0, 1], cam_pos[n, 0, 2]
+    bc0, bc1, bc2 = cam_pos[n, 1, 0], cam_pos[n, 1, 1], cam_pos[n, 1, 2]
+    for j in range(njp):
+        oka = t_ok[0, j]
+        okb = t_ok[1, j]
+        # rows a1 = x' omega_3 - omega_1, a2 = y' omega_3 - omega_2 (eq. 14.42)
+        xn, yn = t_xy[0, 0, j], t_xy[1, 0, j]
+        p0, p1, p2 = xn * a02 - a00, xn * a12 - a10, xn * a22 - a20
+        q0, q1, q2 = yn * a02 - a01, yn * a12 - a11, yn * a22 - a21
+        r1 = p0 * ac0 + p1 * ac1 + p2 * ac2
+        r2 = q0 * ac0 + q1 * ac1 + q2 * ac2
+        m00 = (p0 * p0 + q0 * q0) if oka else 0.0
+        m01 = (p0 * p1 + q0 * q1) if oka else 0.0
+        m02 = (p0 * p2 + q0 * q2) if oka else 0.0
+        m11 = (p1 * p1 + q1 * q1) if oka else 0.0
+        m12 = (p1 * p2 + q1 * q2) if oka else 0.0
+        m22 = (p2 * p2 + q2 * q2) if oka else 0.0
+        b0 = (p0 * r1 + q0 * r2) if oka else 0.0
+        b1 = (p1 * r1 + q1 * r2) if oka else 0.0
+        b2 = (p2 * r1 + q2 * r2) if oka else 0.0
+        xn, yn = t_xy[0, 1, j], t_xy[1, 1, j]
+        p0, p1, p2 = xn * g02 - g00, xn * g12 - g10, xn * g22 - g20
+        q0, q1, q2 = yn * g02 - g01, yn * g12 - g11, yn * g22 - g21
+        r1 = p0 * bc0 + p1 * bc1 + p2 * bc2
+        r2 = q0 * bc0 + q1 * bc1 + q2 * bc2
+        m00 += (p0 * p0 + q0 * q0) if okb else 0.0
+        m01 += (p0 * p1 + q0 * q1) if okb else 0.0
+        m02 += (p0 * p2 + q0 * q2) if okb else 0.0
+        m11 += (p1 * p1 + q1 * q1) if okb else 0.0
+        m12 += (p1 * p2 + q1 * q2) if okb else 0.0
+        m22 += (p2 * p2 + q2 * q2) if okb else 0.0
+        b0 += (p0 * r1 + q0 * r2) if okb else 0.0
+        b1 += (p1 * r1 + q1 * r2) if okb else 0.0
+        b2 += (p2 * r1 + q2 * r2) if okb else 0.0
+        c00 = m11 * m22 - m12 * m12
+        c01 = m02 * m12 - m01 * m22
+        c02 = m01 * m12 - m02 * m11
+        c11 = m00 * m22 - m02 * m02
+        c12 = m01 * m02 - m00 * m12
+        c22 = m00 * m11 - m01 * m01
+        det = m00 * c00 + m01 * c01 + m02 * c02
+        inv = 1.0 / det
+        x0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv - tj[0, j]
+        x1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv - tj[1, j]
+        x2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv - tj[2, j]
+        d = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        tr3 = (m00 + m11 + m22) / 3.0
+        cond = det / max(tr3 * tr3 * tr3, 1e-300)
+        good = oka and okb and cond > min_cond and det != 0.0 and np.isfinite(d)
+        err[j] = d if good else missing
+
+
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _fusion_errors2(f_ok, f_x, f_pq, ray, njp, tj, missing, err):
+    """err[j]: joint j's multi-view fusion error from two views (_k_fuse's information
+    sums; ``missing`` where neither view has the joint or it is not finite)."""
+    ad0, ad1, ad2 = ray[0, 0], ray[0, 1], ray[0, 2]
+    bd0, bd1, bd2 = ray[1, 0], ray[1, 1], ray[1, 2]
+    for j in range(njp):
+        oka = f_ok[0, j]
+        okb = f_ok[1, j]
+        ip = f_pq[0, 0, j]
+        dd = f_pq[1, 0, j] - ip
+        x0, x1, x2 = f_x[0, 0, j], f_x[1, 0, j], f_x[2, 0, j]
+        dx = ad0 * x0 + ad1 * x1 + ad2 * x2
+        m00 = (ip + dd * ad0 * ad0) if oka else 0.0
+        m01 = (dd * ad0 * ad1) if oka else 0.0
+        m02 = (dd * ad0 * ad2) if oka else 0.0
+        m11 = (ip + dd * ad1 * ad1) if oka else 0.0
+        m12 = (dd * ad1 * ad2) if oka else 0.0
+        m22 = (ip + dd * ad2 * ad2) if oka else 0.0
+        b0 = (ip * x0 + dd * dx * ad0) if oka else 0.0
+        b1 = (ip * x1 + dd * dx * ad1) if oka else 0.0
+        b2 = (ip * x2 + dd * dx * ad2) if oka else 0.0
+        ip = f_pq[0, 1, j]
+        dd = f_pq[1, 1, j] - ip
+        x0, x1, x2 = f_x[0, 1, j], f_x[1, 1, j], f_x[2, 1, j]
+        dx = bd0 * x0 + bd1 * x1 + bd2 * x2
+        m00 += (ip + dd * bd0 * bd0) if okb else 0.0
+        m01 += (dd * bd0 * bd1) if okb else 0.0
+        m02 += (dd * bd0 * bd2) if okb else 0.0
+        m11 += (ip + dd * bd1 * bd1) if okb else 0.0
+        m12 += (dd * bd1 * bd2) if okb else 0.0
+        m22 += (ip + dd * bd2 * bd2) if okb else 0.0
+        b0 += (ip * x0 + dd * dx * bd0) if okb else 0.0
+        b1 += (ip * x1 + dd * dx * bd1) if okb else 0.0
+        b2 += (ip * x2 + dd * dx * bd2) if okb else 0.0
+        c00 = m11 * m22 - m12 * m12
+        c01 = m02 * m12 - m01 * m22
+        c02 = m01 * m12 - m02 * m11
+        c11 = m00 * m22 - m02 * m02
+        c12 = m01 * m02 - m00 * m12
+        c22 = m00 * m11 - m01 * m01
+        det = m00 * c00 + m01 * c01 + m02 * c02
+        inv = 1.0 / det
+        x0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv - tj[0, j]
+        x1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv - tj[1, j]
+        x2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv - tj[2, j]
+        d = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        good = (oka or okb) and det != 0.0 and np.isfinite(d)
+        err[j] = d if good else missing
+
+
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _tri_sums(t_ok, t_xy, R, cam_pos, n, kk, njp, acc):
+    """Any number of views: acc[0:9] = each joint's DLT normal equations (m00 m01 m02 m11
+    m12 m22 b0 b1 b2), acc[9] = its view count (scalar code: see above)."""
+    for j in range(njp):
+        for c in range(10):
+            acc[c, j] = 0.0
+    for k in range(kk):
+        c0, c1, c2 = cam_pos[n, k, 0], cam_pos[n, k, 1], cam_pos[n, k, 2]
+        for j in range(njp):
+            if not t_ok[k, j]:
+                continue
+            p0, p1, p2, q0, q1, q2 = _dlt_rows(t_xy[0, k, j], t_xy[1, k, j], R, n, k)
+            r1 = p0 * c0 + p1 * c1 + p2 * c2
+            r2 = q0 * c0 + q1 * c1 + q2 * c2
+            acc[0, j] += p0 * p0 + q0 * q0
+            acc[1, j] += p0 * p1 + q0 * q1
+            acc[2, j] += p0 * p2 + q0 * q2
+            acc[3, j] += p1 * p1 + q1 * q1
+            acc[4, j] += p1 * p2 + q1 * q2
+            acc[5, j] += p2 * p2 + q2 * q2
+            acc[6, j] += p0 * r1 + q0 * r2
+            acc[7, j] += p1 * r1 + q1 * r2
+            acc[8, j] += p2 * r1 + q2 * r2
+            acc[9, j] += 1.0
+
+
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _fusion_sums(f_ok, f_x, f_pq, ray, kk, njp, acc):
+    """acc as in _tri_sums for the multi-view fusion (_k_fuse's information sums)."""
+    for j in range(njp):
+        for c in range(10):
+            acc[c, j] = 0.0
+    for k in range(kk):
+        d0, d1, d2 = ray[k, 0], ray[k, 1], ray[k, 2]
+        for j in range(njp):
+            if not f_ok[k, j]:
+                continue
+            ip = f_pq[0, k, j]
+            dd = f_pq[1, k, j] - ip
+            x0, x1, x2 = f_x[0, k, j], f_x[1, k, j], f_x[2, k, j]
+            dx = d0 * x0 + d1 * x1 + d2 * x2
+            acc[0, j] += ip + dd * d0 * d0
+            acc[1, j] += dd * d0 * d1
+            acc[2, j] += dd * d0 * d2
+            acc[3, j] += ip + dd * d1 * d1
+            acc[4, j] += dd * d1 * d2
+            acc[5, j] += ip + dd * d2 * d2
+            acc[6, j] += ip * x0 + dd * dx * d0
+            acc[7, j] += ip * x1 + dd * dx * d1
+            acc[8, j] += ip * x2 + dd * dx * d2
+            acc[9, j] += 1.0
+
+
+@njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
+def _solve_errors(acc, tj, njp, min_count, min_cond, missing, err):
+    """err[j] from acc (_tri_sums / _fusion_sums): the solution's error, or ``missing``
+    where fewer than ``min_count`` views had the joint, the conditioning is not above
+    ``min_cond`` or anything is not finite."""
+    for j in range(njp):
+        d, det, cond = _solve_error(acc[0, j], acc[1, j], acc[2, j], acc[3, j], acc[4, j],
+                                    acc[5, j], acc[6, j], acc[7, j], acc[8, j], tj, j)
+        good = (acc[9, j] >= min_count and cond > min_cond and det != 0.0
+                and np.isfinite(d))
+        err[j] = d if good else missing
+
+
 # --------------------------------------------------------------------------------------
 # Fused errors for the environment: every piece the rewards need, in one pass
 # --------------------------------------------------------------------------------------
@@ -1135,23 +1431,25 @@ def multiview_numpy(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos
 # precisions without square roots: equal to rounding).
 #
 # Noise: the separate functions draw each array over all views at once; here the draws
-# are made view by view inside the kernel, from the same Generator, so that no
-# multi-megabyte noise arrays are written and read back each step (~1 ms a step at
-# 4096 x 2). Per view (n, k), in order: single-view (root 3, then 14 x 3 articulation),
-# detector (14 x 2 pixel normals, then 14 uniforms), multi-view (root 3, then 14 x 3); a
-# fixed count per view whatever the data. ``SceneNoise.draw`` draws the same numbers into
-# arrays, which ``scene_errors`` also accepts and ``scene_errors_reference`` replays
-# through the separate functions: tests/test_mocap.py checks all three agree.
+# are made view by view inside the kernel, so that no multi-megabyte noise arrays are
+# written and read back each step (~1 ms a step at 4096 x 2). A call takes one 64-bit
+# key from its Generator; each view then draws from its own stream (_seed_view), and only
+# if the detector finds the person in it (no term reads an undetected view's noise). Per
+# view (n, k), in order: single-view (root 3, then 14 x 3 articulation), detector (14 x 2
+# pixel normals, then 14 uniforms), multi-view (root 3, then 14 x 3). ``SceneNoise.draw``
+# draws the same numbers into arrays (for every view), which ``scene_errors`` also
+# accepts and ``scene_errors_reference`` replays through the separate functions:
+# tests/test_mocap.py checks all three agree.
 # error_model="numpy": a float division by zero gives inf / NaN instead of raising, so
 # no check and branch at every division (the divisors here are guarded or nonzero).
 @njit(cache=True, fastmath={"contract", "arcp"}, error_model="numpy")
 def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_tri, do_mv,
-                    src, rng, st, sv_root, sv_art, det_noise, det_u01, mv_root, mv_art,
+                    src, key, st, sv_root, sv_art, det_noise, det_u01, mv_root, mv_art,
                     sv_j, sv_w, tri_j, mv_j, mv_w, do_view, vw_dpx, vw_fully, vw_partly):
     nn, kk = cam_pos.shape[0], cam_pos.shape[1]
     nj = joints.shape[1]
-    # this view's noise: drawn here (src: a Generator or an SFC64 state) or copied from the
-    # arrays (src _SRC_ARRAYS)
+    # a detected view's noise: drawn here from its own stream (src _SRC_KEYED: ``key``; st
+    # the uint64[4] scratch state) or copied from the arrays (src _SRC_ARRAYS)
     inline = src != _SRC_ARRAYS
     # flat: root (3) then articulation (J x 3) / the pixel normals (J x 2) / uniforms (J)
     s_nz = np.empty(3 + 3 * nj)
@@ -1163,17 +1461,22 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
     inimg = np.empty(nj, dtype=np.bool_)
     phide = np.empty(nj)
     occl = np.empty(nj)
-    # Per scene, phase 1 (view by view) leaves each view's per-joint terms here; phase 2
-    # (joint by joint) sums them over the views in registers, in view order as
-    # _k_triangulate and _k_fuse do.
-    t_ok = np.zeros((nj, kk), dtype=np.bool_)  # the detector sees the joint (finite pixels)
-    t_xn = np.zeros((nj, kk))  # normalised image coordinates x', y'
-    t_yn = np.zeros((nj, kk))
-    f_ok = np.zeros((nj, kk), dtype=np.bool_)  # the single-view estimate has the joint
-    f_x = np.zeros((nj, kk, 3))  # that estimate
-    f_ip = np.zeros((nj, kk))  # its precisions across / along the ray
-    f_iq = np.zeros((nj, kk))
+    # Per scene, phase 1 (view by view) leaves each view's per-joint terms here, (view,
+    # joint) with the joints padded to njp (a multiple of the 4-double SIMD width; the pad
+    # joints are never "ok"); phase 2 sums them over the views in view order (as
+    # _k_triangulate and _k_fuse do) with the joints in the inner loop, branch-free
+    # (a term that is not ok adds 0.0), so that loop and the 3 x 3 solves vectorise.
+    njp = (nj + 3) // 4 * 4
+    t_ok = np.zeros((kk, njp), dtype=np.bool_)  # the detector sees the joint (finite pixels)
+    t_xy = np.zeros((2, kk, njp))  # normalised image coordinates x', y'
+    f_ok = np.zeros((kk, njp), dtype=np.bool_)  # the single-view estimate has the joint
+    f_x = np.zeros((3, kk, njp))  # that estimate
+    f_pq = np.zeros((2, kk, njp))  # its precisions across / along the ray
     ray = np.zeros((kk, 3))
+    # phase 2's sums (normal equations, counts), errors and the scene's joints, padded
+    acc = np.zeros((10, njp))
+    err = np.zeros(njp)
+    tj = np.zeros((3, njp))
     wsum = 0.0
     for j in range(nj):
         wsum += w[j]
@@ -1184,35 +1487,37 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
         cyaw = np.cos(yaw[n])
         syaw = np.sin(yaw[n])
         for k in range(kk):
-            if do_sv:
-                if inline:
-                    _fill_normals(src, rng, st, s_nz, 0, 3 + 3 * nj)
-                else:
+            det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
+                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
+            # Only a detected view's noise is used (every term below reads it behind
+            # ``inimg[j] and det``), so only a detected view draws (see _seed_view).
+            if det and inline and (do_sv or do_tri or do_mv):
+                _seed_view(key, n * kk + k, st)
+                if do_sv:
+                    _sfc_normals(st, s_nz, 0, 3 + 3 * nj)
+                if do_tri:
+                    _sfc_normals(st, d_nz, 0, 2 * nj)
+                    _sfc_uniforms(st, d_u, 0, nj)
+                if do_mv:
+                    _sfc_normals(st, m_nz, 0, 3 + 3 * nj)
+            elif det:
+                if do_sv:
                     for c in range(3):
                         s_nz[c] = sv_root[n, k, c]
                     for j in range(nj):
                         for c in range(3):
                             s_nz[3 + 3 * j + c] = sv_art[n, k, j, c]
-            if do_tri:
-                if inline:
-                    _fill_normals(src, rng, st, d_nz, 0, 2 * nj)
-                    _fill_uniforms(src, rng, st, d_u, 0, nj)
-                else:
+                if do_tri:
                     for j in range(nj):
                         d_nz[2 * j] = det_noise[n, k, j, 0]
                         d_nz[2 * j + 1] = det_noise[n, k, j, 1]
                         d_u[j] = det_u01[n, k, j]
-            if do_mv:
-                if inline:
-                    _fill_normals(src, rng, st, m_nz, 0, 3 + 3 * nj)
-                else:
+                if do_mv:
                     for c in range(3):
                         m_nz[c] = mv_root[n, k, c]
                     for j in range(nj):
                         for c in range(3):
                             m_nz[3 + 3 * j + c] = mv_art[n, k, j, c]
-            det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
-                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
             if do_view:  # kernels.view's projection outputs (the environment skips its own)
                 vw_dpx[n, k] = d_pxv
                 vw_fully[n, k] = n_view == nj
@@ -1230,9 +1535,9 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                         u = uv[j, 0] + sig * d_nz[2 * j]
                         v = uv[j, 1] + sig * d_nz[2 * j + 1]
                         ok = np.isfinite(u) and np.isfinite(v)
-                        t_xn[j, k] = (u - cx) * ifx
-                        t_yn[j, k] = (v - cy) * ify
-                    t_ok[j, k] = ok
+                        t_xy[0, k, j] = (u - cx) * ifx
+                        t_xy[1, k, j] = (v - cy) * ify
+                    t_ok[k, j] = ok
             if not (do_sv or do_mv):
                 continue
             # _k_single's error model for this view.
@@ -1273,133 +1578,83 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                 e2 = sig_lat * (z2 - zp * rz) + (sig_depth * zp) * rz
                 for j in range(nj):
                     ok = inimg[j] and det
-                    f_ok[j, k] = ok
+                    f_ok[k, j] = ok
                     if not ok:
                         continue
                     art = art0 * (1.0 + svo * occl[j])
-                    f_x[j, k, 0] = joints[n, j, 0] + e0 + art * m_nz[3 + 3 * j]
-                    f_x[j, k, 1] = joints[n, j, 1] + e1 + art * m_nz[4 + 3 * j]
-                    f_x[j, k, 2] = joints[n, j, 2] + e2 + art * m_nz[5 + 3 * j]
+                    f_x[0, k, j] = joints[n, j, 0] + e0 + art * m_nz[3 + 3 * j]
+                    f_x[1, k, j] = joints[n, j, 1] + e1 + art * m_nz[4 + 3 * j]
+                    f_x[2, k, j] = joints[n, j, 2] + e2 + art * m_nz[5 + 3 * j]
                     # _k_fuse's precisions ip = 1 / max(sp, 1e-9)^2, iq likewise with sq,
                     # without the square roots and with one division for both (equal to
                     # rounding).
                     vp = max(art * art + sig_lat * sig_lat, 1e-18)
                     vq = max(art * art + sig_depth * sig_depth, 1e-18)
                     ipq = 1.0 / (vp * vq)
-                    f_ip[j, k] = vq * ipq
-                    f_iq[j, k] = vp * ipq
+                    f_pq[0, k, j] = vq * ipq
+                    f_pq[1, k, j] = vp * ipq
+        if do_tri or do_mv:
+            for j in range(nj):
+                tj[0, j] = joints[n, j, 0]
+                tj[1, j] = joints[n, j, 1]
+                tj[2, j] = joints[n, j, 2]
         if do_tri:
+            if kk == 2:
+                _tri_errors2(t_ok, t_xy, R, cam_pos, n, njp, tj, min_cond, missing, err)
+            else:
+                _tri_sums(t_ok, t_xy, R, cam_pos, n, kk, njp, acc)
+                _solve_errors(acc, tj, njp, 2.0, min_cond, missing, err)
             s = 0.0
             for j in range(nj):
-                m00 = m01 = m02 = m11 = m12 = m22 = 0.0
-                b0 = b1 = b2 = 0.0
-                cnt = 0
-                for k in range(kk):
-                    if not t_ok[j, k]:
-                        continue
-                    cnt += 1
-                    xn = t_xn[j, k]
-                    yn = t_yn[j, k]
-                    # rows a1 = x' omega_3 - omega_1, a2 = y' omega_3 - omega_2 (eq. 14.42)
-                    p0 = xn * R[n, k, 0, 2] - R[n, k, 0, 0]
-                    p1 = xn * R[n, k, 1, 2] - R[n, k, 1, 0]
-                    p2 = xn * R[n, k, 2, 2] - R[n, k, 2, 0]
-                    q0 = yn * R[n, k, 0, 2] - R[n, k, 0, 1]
-                    q1 = yn * R[n, k, 1, 2] - R[n, k, 1, 1]
-                    q2 = yn * R[n, k, 2, 2] - R[n, k, 2, 1]
-                    c0, c1, c2 = cam_pos[n, k, 0], cam_pos[n, k, 1], cam_pos[n, k, 2]
-                    r1 = p0 * c0 + p1 * c1 + p2 * c2
-                    r2 = q0 * c0 + q1 * c1 + q2 * c2
-                    m00 += p0 * p0 + q0 * q0
-                    m01 += p0 * p1 + q0 * q1
-                    m02 += p0 * p2 + q0 * q2
-                    m11 += p1 * p1 + q1 * q1
-                    m12 += p1 * p2 + q1 * q2
-                    m22 += p2 * p2 + q2 * q2
-                    b0 += p0 * r1 + q0 * r2
-                    b1 += p1 * r1 + q1 * r2
-                    b2 += p2 * r1 + q2 * r2
-                x0, x1, x2, dt = _k_solve3(m00, m01, m02, m11, m12, m22, b0, b1, b2)
-                tr3 = (m00 + m11 + m22) / 3.0
-                cond = dt / max(tr3 * tr3 * tr3, 1e-300)
-                e = missing
-                if (cnt >= 2 and cond > min_cond and np.isfinite(x0) and np.isfinite(x1)
-                        and np.isfinite(x2)):
-                    dx = x0 - joints[n, j, 0]
-                    dy = x1 - joints[n, j, 1]
-                    dz = x2 - joints[n, j, 2]
-                    d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    if np.isfinite(d):
-                        e = d
-                s += e
+                s += err[j]
             tri_j[n] = s / nj
         if do_mv:
+            if kk == 2:
+                _fusion_errors2(f_ok, f_x, f_pq, ray, njp, tj, missing, err)
+            else:
+                _fusion_sums(f_ok, f_x, f_pq, ray, kk, njp, acc)
+                _solve_errors(acc, tj, njp, 1.0, -np.inf, missing, err)
             s = 0.0
             sw = 0.0
             for j in range(nj):
-                m00 = m01 = m02 = m11 = m12 = m22 = 0.0
-                b0 = b1 = b2 = 0.0
-                cnt = 0
-                for k in range(kk):
-                    if not f_ok[j, k]:
-                        continue
-                    cnt += 1
-                    ip = f_ip[j, k]
-                    dd = f_iq[j, k] - ip
-                    d0, d1, d2 = ray[k, 0], ray[k, 1], ray[k, 2]
-                    x0, x1, x2 = f_x[j, k, 0], f_x[j, k, 1], f_x[j, k, 2]
-                    dx = d0 * x0 + d1 * x1 + d2 * x2
-                    m00 += ip + dd * d0 * d0
-                    m01 += dd * d0 * d1
-                    m02 += dd * d0 * d2
-                    m11 += ip + dd * d1 * d1
-                    m12 += dd * d1 * d2
-                    m22 += ip + dd * d2 * d2
-                    b0 += ip * x0 + dd * dx * d0
-                    b1 += ip * x1 + dd * dx * d1
-                    b2 += ip * x2 + dd * dx * d2
-                x0, x1, x2, _ = _k_solve3(m00, m01, m02, m11, m12, m22, b0, b1, b2)
-                e = missing
-                if cnt > 0 and np.isfinite(x0) and np.isfinite(x1) and np.isfinite(x2):
-                    dx = x0 - joints[n, j, 0]
-                    dy = x1 - joints[n, j, 1]
-                    dz = x2 - joints[n, j, 2]
-                    d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    if np.isfinite(d):
-                        e = d
-                s += e
-                sw += e * w[j]
+                s += err[j]
+                sw += err[j] * w[j]
             mv_j[n] = s / nj
             mv_w[n] = sw / wsum
 
 
 @njit(cache=True)
-def _k_draw_views(src, rng, st, do_sv, do_tri, do_mv, sv_root, sv_art, det_noise, det_u01,
-                  mv_root, mv_art):
-    # _k_scene_errors' inline draws, in its order, into the (C-contiguous) arrays.
+def _k_draw_views(key, st, do_sv, do_tri, do_mv, sv_root, sv_art, det_noise, det_u01, mv_root,
+                  mv_art):
+    # every view's numbers, from its own stream in _k_scene_errors' order, into the
+    # (C-contiguous) arrays
     nj = sv_art.shape[2]
     sv_r, sv_a = sv_root.reshape(-1), sv_art.reshape(-1)
     mv_r, mv_a = mv_root.reshape(-1), mv_art.reshape(-1)
     d_n, d_u = det_noise.reshape(-1), det_u01.reshape(-1)
     for v in range(mv_root.shape[0] * mv_root.shape[1]):
+        _seed_view(key, v, st)
         if do_sv:
-            _fill_normals(src, rng, st, sv_r, 3 * v, 3)
-            _fill_normals(src, rng, st, sv_a, 3 * nj * v, 3 * nj)
+            _sfc_normals(st, sv_r, 3 * v, 3)
+            _sfc_normals(st, sv_a, 3 * nj * v, 3 * nj)
         if do_tri:
-            _fill_normals(src, rng, st, d_n, 2 * nj * v, 2 * nj)
-            _fill_uniforms(src, rng, st, d_u, nj * v, nj)
+            _sfc_normals(st, d_n, 2 * nj * v, 2 * nj)
+            _sfc_uniforms(st, d_u, nj * v, nj)
         if do_mv:
-            _fill_normals(src, rng, st, mv_r, 3 * v, 3)
-            _fill_normals(src, rng, st, mv_a, 3 * nj * v, 3 * nj)
+            _sfc_normals(st, mv_r, 3 * v, 3)
+            _sfc_normals(st, mv_a, 3 * nj * v, 3 * nj)
 
 
 class SceneNoise:
     """The numbers ``scene_errors`` draws from its rng, as arrays (tests, numpy path).
 
-    ``draw`` fills the arrays of the requested pieces view by view, in the order of
-    ``scene_errors``: for each scene n and view k, single-view (sv_root[n, k] (3,), then
-    sv_art[n, k] (14, 3)), detector (det_noise[n, k] (14, 2), then det_u01[n, k] (14,)
-    uniforms), multi-view (mv_root[n, k], mv_art[n, k]). ``replay`` hands the arrays to
+    ``draw`` takes one key from ``rng`` (as ``scene_errors`` does) and fills the arrays of
+    the requested pieces for every view v = n K + k from that view's own stream
+    (``view_stream_state(key, v)``; see _seed_view), in the order of ``scene_errors``:
+    single-view (sv_root[n, k] (3,), then sv_art[n, k] (14, 3)), detector (det_noise[n, k]
+    (14, 2), then det_u01[n, k] (14,) uniforms), multi-view (mv_root[n, k], mv_art[n, k]).
+    ``scene_errors`` draws only a detected view's numbers (no other view uses them), the
+    same numbers as here. ``replay`` hands the arrays to
     the separate functions (single_view_*, detect_2d_*, multiview_* in fusion mode) as
     the draws they make, in their order.
     """
@@ -1416,11 +1671,9 @@ class SceneNoise:
     def draw(self, rng: np.random.Generator, single: bool, tri: bool, multi: bool) -> None:
         if not HAVE_NUMBA:  # pragma: no cover - numba is a dependency
             raise RuntimeError("SceneNoise.draw needs numba")
-        d = _DrawSource(rng)
-        _k_draw_views(d.src, d.kernel_rng, d.state, bool(single), bool(tri), bool(multi),
-                      self.sv_root, self.sv_art, self.det_noise, self.det_u01, self.mv_root,
-                      self.mv_art)
-        d.done()
+        _k_draw_views(_draw_key(rng), np.zeros(4, dtype=np.uint64), bool(single), bool(tri),
+                      bool(multi), self.sv_root, self.sv_art, self.det_noise, self.det_u01,
+                      self.mv_root, self.mv_art)
 
     def replay(self, single: bool, tri: bool, multi: bool) -> _Replay:
         """A stand-in Generator: each draw returns (a copy of) the next array."""
@@ -1458,7 +1711,8 @@ def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r
     ``single_view_estimate``); ``tri``: "tri_dj" (N,) (d_J of ``triangulate`` of
     ``detect_2d``); ``multi``: "mv_dj", "mv_dw" (N,) (of ``multiview_estimate``, fusion
     mode only: the caller uses the separate functions for "triangulate" mode). The noise
-    is drawn from ``rng`` view by view, or taken from ``noise`` (``SceneNoise.draw``
+    comes from ``rng`` (one 64-bit key a call, whatever the data; each detected view then
+    draws from its own stream, see SceneNoise) or from ``noise`` (``SceneNoise.draw``
     gives the same numbers): exactly one of the two. d_W uses ``weights`` (default
     JOINT_WEIGHTS). ``out``: the dict of an earlier call with the same N, K, written into
     again (no allocations); keys of pieces not requested are left as they were.
@@ -1488,14 +1742,16 @@ def scene_errors(cfg: MocapModelConfig, camera: CameraConfig, joints, cam_pos, r
             if a.shape != (n, k) or a.dtype != dt or not a.flags.c_contiguous:
                 raise ValueError(f"scene_errors: view arrays must be C-contiguous ({n}, {k}) "
                                  "float64, bool, bool")
-    d = _DrawSource(rng)
+    if noise is None:
+        src_kind, key = _SRC_KEYED, _draw_key(rng)
+    else:
+        src_kind, key = _SRC_ARRAYS, np.uint64(0)
     _k_scene_errors(_params(cfg, camera), _c(joints), _c(cam_pos), _c(r), _c(yaw), _c(w),
                     MISSING_JOINT_ERROR_M, float(cfg.tri_min_conditioning), bool(single),
-                    bool(tri), bool(multi), d.src, d.kernel_rng, d.state,
+                    bool(tri), bool(multi), src_kind, key, np.zeros(4, dtype=np.uint64),
                     src.sv_root, src.sv_art, src.det_noise, src.det_u01, src.mv_root,
                     src.mv_art, out["sv_dj"], out["sv_dw"], out["tri_dj"], out["mv_dj"],
                     out["mv_dw"], view is not None, vw[0], vw[1], vw[2])
-    d.done()
     return out
 
 

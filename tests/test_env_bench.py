@@ -54,3 +54,19 @@ def test_task_package_exports_lazily():
             "try:\n    t.nothing\nexcept AttributeError:\n    pass\nelse:\n    raise SystemExit(3)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_bench_reports_the_visible_share_and_flies_the_orbit(capsys):
+    """The MoCap model draws only for views that see the person, so each row says how
+    many did; the orbit baseline keeps the person in view (the workload of a trained
+    policy), random actions lose it."""
+    assert main(["bench", "env", "--json", "--seconds", "0.05", "--scenes", "16",
+                 "--drones", "2", "--actions", "orbit"]) == 0
+    orbit = json.loads(capsys.readouterr().out)
+    assert orbit["actions"] == "orbit"
+    row = orbit["results"][0]
+    assert row["actions"] == "orbit" and row["partly_visible_share"] > 0.9
+    assert main(["bench", "env", "--json", "--seconds", "0.05", "--scenes", "16",
+                 "--drones", "2"]) == 0
+    rnd = json.loads(capsys.readouterr().out)["results"][0]
+    assert rnd["actions"] == "random" and 0.0 <= rnd["partly_visible_share"] <= 1.0

@@ -493,17 +493,50 @@ def test_scene_errors_equal_the_separate_pieces(seed, k, camera, single, tri, mu
             np.testing.assert_allclose(got[key], v, rtol=tol, atol=tol)
 
 
+def _splitmix64(z):
+    """SplitMix64's output function (Vigna's splitmix64.c), in Python integers."""
+    m = 2**64 - 1
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & m
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & m
+    return z ^ (z >> 31)
+
+
+def test_view_streams_are_splitmix_seeded_sfc64():
+    g = 0x9E3779B97F4A7C15
+    assert _splitmix64(g) == 0xE220A8397B1DCDAF  # splitmix64 seeded 0: its first output
+    for key, v in ((0, 0), (12345, 7), (2**64 - 1, 8191)):
+        base = key + 3 * v * g
+        words = [_splitmix64((base + i * g) % 2**64) for i in (1, 2, 3)]
+        bg = np.random.SFC64()
+        bg.state = {"bit_generator": "SFC64", "has_uint32": 0, "uinteger": 0,
+                    "state": {"state": np.array(words + [1], dtype=np.uint64)}}
+        bg.random_raw(12)  # numpy's own warm-up after seeding
+        np.testing.assert_array_equal(M.view_stream_state(key, v), bg.state["state"]["state"])
+    # distinct views and keys: distinct streams
+    states = {tuple(M.view_stream_state(k, v)) for k in (1, 2) for v in range(100)}
+    assert len(states) == 200
+
+
 @pytest.mark.parametrize("sfc64", [False, True])
 def test_scene_errors_draw_view_by_view_and_check_arguments(sfc64):
     noise = M.SceneNoise(5, 2)
-    noise.draw(_gen(3, sfc64), True, True, False)
+    rng = _gen(3, sfc64)
+    noise.draw(rng, True, True, False)
+    after = rng.random()
     ref = _gen(3, sfc64)
+    key = int(ref.integers(0, 2**64, dtype=np.uint64))  # one key a call
+    assert ref.random() == after
     for n in range(5):
-        for k in range(2):  # view by view: single-view root, articulation, then detector
-            np.testing.assert_array_equal(noise.sv_root[n, k], ref.standard_normal(3))
-            np.testing.assert_array_equal(noise.sv_art[n, k], ref.standard_normal((14, 3)))
-            np.testing.assert_array_equal(noise.det_noise[n, k], ref.standard_normal((14, 2)))
-            np.testing.assert_array_equal(noise.det_u01[n, k], ref.random(14))
+        for k in range(2):  # view by view, each from its own stream: numpy's SFC64 there
+            st = M.view_stream_state(key, n * 2 + k)
+            bg = np.random.SFC64()
+            bg.state = {"bit_generator": "SFC64", "has_uint32": 0, "uinteger": 0,
+                        "state": {"state": st.copy()}}
+            g = np.random.Generator(bg)  # single-view root, articulation, then detector
+            np.testing.assert_array_equal(noise.sv_root[n, k], g.standard_normal(3))
+            np.testing.assert_array_equal(noise.sv_art[n, k], g.standard_normal((14, 3)))
+            np.testing.assert_array_equal(noise.det_noise[n, k], g.standard_normal((14, 2)))
+            np.testing.assert_array_equal(noise.det_u01[n, k], g.random(14))
     assert not noise.mv_art.any()  # not requested, not drawn
     geom = _random_views(0, 4, 2, FIREFLY)
     with pytest.raises(ValueError):  # N = 4, arrays for N = 5
@@ -513,8 +546,8 @@ def test_scene_errors_draw_view_by_view_and_check_arguments(sfc64):
     with pytest.raises(ValueError):
         M.scene_errors(M.MocapModelConfig(multiview_mode="triangulate"), FIREFLY, *geom,
                        False, False, True, rng=np.random.default_rng(0))
-    # same seed, same errors; another seed, other errors; the draw count does not depend
-    # on the data (the stream stays aligned)
+    # same seed, same errors; another seed, other errors; the Generator gives one key a
+    # call whatever the data (the stream stays aligned)
     r1, r2 = np.random.default_rng(8), np.random.default_rng(8)
     a = M.scene_errors(CFG, FIREFLY, *geom, True, True, True, rng=r1)
     b = M.scene_errors(CFG, FIREFLY, *_random_views(1, 4, 2, FIREFLY), True, True, True,
