@@ -132,6 +132,12 @@ def _iv(kind: str, amount: float, detail: str) -> Intervention:
     return _tuple_new(Intervention, (kind, amount, detail))
 
 
+def _t_out(now) -> float:
+    """The time stamp of the command returned for ``now``: 0.0 where it is no finite
+    number."""
+    return now if isinstance(now, (int, float)) and _isfinite(now) else 0.0
+
+
 # Intervention kinds (documented, stable: logs and tests use them).
 INVALID_INPUT = "invalid_input"
 SPEED_XY = "speed_xy"
@@ -152,7 +158,15 @@ _D_INFEASIBLE = "limits conflict; the person keep-out core, then the fence won"
 
 # The compiled path's buffers are sized for this many teammates at first (grown on demand).
 _TEAMMATES_PREALLOCATED = 8
-_PACKERS: dict[int, struct.Struct] = {}  # the call's input layout, per teammate count
+# The call's input layout (aircap.safety.kernel's IN_*, TM_W; checked at set-up): the own
+# state and command (12), IN_HAS_PERSON, the person (8, zeros without one), IN_NT; then
+# TM_W numbers per teammate from IN_TM.
+_IN_LAYOUT = (12, 13, 21, 22, 8)  # IN_HAS_PERSON, IN_PP0, IN_NT, IN_TM, TM_W
+_PACK_OWN_PERSON = struct.Struct("22d").pack_into
+_PACK_OWN = struct.Struct("13d64xd").pack_into
+_PACK_TM = struct.Struct("8d").pack_into
+_IN_TM_BYTES = 8 * 22
+_TM_BYTES = 8 * 8
 _UNPACKS: dict = {}  # unpackers of the command and n intervention records
 _UNPACK4 = struct.Struct("4d").unpack_from
 _log = logging.getLogger(__name__)
@@ -547,6 +561,9 @@ class SafetyFilter:
             self._fp, self._ip = K.pack_params(self._k, extra, _ESCAPE_SLACK_M_S, _ROTATIONS,
                                                _TILTS, self._grid, self._segs, fence, parts)
             self._fmax = int(self._ip[K.I_FMAX])
+            if (K.IN_HAS_PERSON, K.IN_PP0, K.IN_NT, K.IN_TM, K.TM_W) != _IN_LAYOUT or \
+                    K.IN_PT != K.IN_NT - 1:
+                raise RuntimeError("the kernel's input layout is not the one filter() packs")
             self._in_tm, self._tm_w = K.IN_TM, K.TM_W
             self._cap = -1
             self._grow(_TEAMMATES_PREALLOCATED)
@@ -653,58 +670,61 @@ class SafetyFilter:
         kernel = self._kernel
         if kernel is None:
             return self._filter_python(now, own, cmd, teammates, person)
-        t_out = now if isinstance(now, (int, float)) and _isfinite(now) else 0.0
+        inp = self._inp
         try:
             px, py, pz = own.position_enu_m
             vx, vy, vz = own.velocity_enu_m_s
             yaw = own.yaw_rad
             hx, hy, hz = cmd.velocity_heading_m_s
             wr = cmd.yaw_rate_rad_s
-            own_id = own.drone_id
-            if person is not None:
-                pp, pv, pstd, pt = (person.position_enu_m, person.velocity_enu_m_s,
-                                    person.position_std_m, person.t_s)
             ok = _isfinite(now + px + py + pz + vx + vy + vz + yaw + hx + hy + hz + wr)
-            # (the inputs in the kernel's layout, IN_*: NT and the person filled below)
-            vals = [now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr, 0.0, 0.0, 0.0, 0.0,
-                    0.0, 0.0, 0.0, 0.0, 0.0, 0]
             # One pass over the teammates, with the same checks in the same order as
-            # _filter_python (every attribute read; each sum only while all is finite).
-            nt = 0
+            # _filter_python (every attribute read; each sum only while all is finite),
+            # each packed into the kernel's input (IN_TM + TM_W j) as it is read.
+            own_id = own.drone_id
             oint = own_id.__class__ is int
+            nt = 0
+            o = _IN_TM_BYTES
             for s, a in teammates:
                 tp, tv, ta, tid = s.position_enu_m, s.velocity_enu_m_s, float(a), s.drone_id
                 if ok:
                     ok = _isfinite(tp[0] + tp[1] + tp[2] + tv[0] + tv[1] + tv[2] + ta)
                     # the coincident split's side (by drone id, else by index)
                     first = own_id > tid if oint and tid.__class__ is int else nt % 2 == 0
-                    vals += (tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
-                             1.0 if first else 0.0)
+                    if nt < self._cap:
+                        _PACK_TM(inp, o, tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
+                                 1.0 if first else 0.0)
                 nt += 1
+                o += _TM_BYTES
             if person is not None:
+                pp, pv, pstd, pt = (person.position_enu_m, person.velocity_enu_m_s,
+                                    person.position_std_m, person.t_s)
                 ok = ok and _isfinite(pp[0] + pp[1] + pp[2] + pv[0] + pv[1] + pv[2] + pt)
             ok = ok and -1e6 < px < 1e6 and -1e6 < py < 1e6 and -1e6 < pz < 1e6 and \
                 vx * vx + vy * vy + vz * vz < 1e4
-        except (TypeError, ValueError, AttributeError, IndexError):
-            return self._hold(t_out, "malformed input")
+        except (TypeError, ValueError, AttributeError, IndexError, OverflowError,
+                struct.error):
+            return self._hold(_t_out(now), "malformed input")
         if not ok:
-            return self._hold(t_out, "non-finite input (own state, command, teammate or "
-                                     "person)")
-        if nt > self._cap:
+            return self._hold(_t_out(now), "non-finite input (own state, command, teammate "
+                                           "or person)")
+        # (now is a finite number here)
+        t_out = now if now.__class__ is float or isinstance(now, (int, float)) else 0.0
+        if nt > self._cap:  # a bigger swarm than seen so far: grow, then pack again
             self._grow(nt)
-        vals[21] = nt
-        if person is not None:
-            vals[12:21] = (1.0, pp[0], pp[1], pp[2], pv[0], pv[1], pv[2], pstd, pt)
-        packer = _PACKERS.get(nt)
-        if packer is None:
-            packer = _PACKERS[nt] = struct.Struct(f"{self._in_tm + self._tm_w * nt}d").pack_into
+            return self.filter(now, own, cmd, teammates, person)
         try:
-            packer(self._inp, 0, *vals)
+            # the own state, the command, the person (IN_HAS_PERSON ... IN_PT) and NT
+            if person is not None:
+                _PACK_OWN_PERSON(inp, 0, now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr,
+                                 1.0, pp[0], pp[1], pp[2], pv[0], pv[1], pv[2], pstd, pt, nt)
+            else:
+                _PACK_OWN(inp, 0, now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr, 0.0, nt)
         except (TypeError, ValueError, OverflowError, struct.error):
             # (a non-number position_std_m, where _filter_python raises)
             return self._hold(t_out, "malformed input")
         out = self._out
-        n = kernel(self._fp, self._ip, self._inp, out)
+        n = kernel(self._fp, self._ip, inp, out)
         if n > 0:
             if n > 0xFFFF:  # (flags: new labels to format, or too many for the table)
                 n = self._labels(n)

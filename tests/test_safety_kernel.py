@@ -131,6 +131,35 @@ def test_malformed_objects_give_the_same_hold(bad):
     assert fc.invalid_count == fp.invalid_count == 5
 
 
+def test_odd_values_inside_the_messages_give_the_same_hold():
+    """Non-numbers and wrong shapes inside otherwise well-formed messages: the compiled
+    filter (which packs the inputs with struct) holds exactly where, and as, the Python
+    filter does."""
+    fc, fp = pair(CFG, None)
+    fc.invalid_count = fp.invalid_count = 0
+    own = DroneState(0.0, 0, (0.0, 0.0, 5.0))
+    cmd = VelocityCommand(0.0, (1.0, 0.0, 0.0), 0.0)
+    mate = DroneState(0.0, 1, (1.0, 1.0, 5.0))
+    person = PersonEstimate(0.0, (3.0, 0.0, 4.0))
+    cases = [
+        (0.0, own, cmd, None, None),
+        (0.0, DroneState(0.0, 0, ("a", 0.0, 5.0)), cmd, [], None),
+        (0.0, DroneState(0.0, 0, (0.0, 0.0)), cmd, [], None),
+        (0.0, own, VelocityCommand(0.0, (1.0, 0.0, 0.0, 0.0), 0.0), [], None),
+        (0.0, own, cmd, [(DroneState(0.0, 1, (1.0, None, 5.0)), 0.1)], None),
+        (0.0, own, cmd, [(mate, "x")], None),
+        (0.0, own, cmd, [(mate, "0.1")], person),
+        (0.0, own, cmd, [(mate, 0.1)], PersonEstimate(0.0, (3.0, 0.0))),
+        (math.nan, own, cmd, [(DroneState(0.0, 1, ("a", 1.0, 5.0)), 0.1)], None),
+        ("now", own, cmd, [], None),
+        (True, own, cmd, [(mate, 1)], person),
+    ]
+    for args in cases:
+        a, b = fc.filter(*args), fp.filter(*args)
+        assert a[0] == b[0] and a[1] == b[1], args
+    assert fc.invalid_count == fp.invalid_count == 9
+
+
 # ----------------------------------------------------------------- closed loop
 @pytest.fixture
 def reached(monkeypatch):
