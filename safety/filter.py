@@ -437,8 +437,8 @@ def _entry_point(dispatcher):
     """The compiled function's own CPython wrapper (numba's CompileResult.entry_point),
     called without the dispatcher's per-call type dispatch. Measured (bench loop, cold
     caches): the dispatcher's typeof / overload lookup is most of a call's overhead, and
-    the filter's arguments always have the one signature compiled (C-contiguous float64,
-    int64, float64, float64 vectors). Falls back to the dispatcher itself where numba does
+    the filter's argument always has the one signature compiled (one C-contiguous float64
+    vector, kernel.make_buffer). Falls back to the dispatcher itself where numba does
     not expose it."""
     try:
         (sig,) = dispatcher.signatures
@@ -612,11 +612,13 @@ class SafetyFilter:
     def _grow(self, nt: int) -> None:
         """(Re)allocate the call's buffers for ``nt`` teammates (doubling): sized by the
         largest swarm seen, so a bigger one costs one reallocation, not a fallback."""
-        from aircap.safety.kernel import out_size
+        from aircap.safety.kernel import buffer_views, make_buffer, out_size
 
         cap = max(nt, 2 * self._cap)
-        self._inp = np.zeros(self._in_tm + self._tm_w * cap)
-        self._out = np.zeros(out_size(self._fmax, cap))
+        # (fp and ip copied as they are: fp's label table is state the id tables follow)
+        self._buf = make_buffer(self._fp, self._ip, self._in_tm + self._tm_w * cap,
+                                out_size(self._fmax, cap))
+        self._fp, self._ip, self._inp, self._out = buffer_views(self._buf)
         self._cap = cap
 
     def _warm_up(self) -> None:
@@ -724,7 +726,7 @@ class SafetyFilter:
             # (a non-number position_std_m, where _filter_python raises)
             return self._hold(t_out, "malformed input")
         out = self._out
-        n = kernel(self._fp, self._ip, inp, out)
+        n = kernel(self._buf)
         if n > 0:
             if n > 0xFFFF:  # (flags: new labels to format, or too many for the table)
                 n = self._labels(n)

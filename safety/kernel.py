@@ -8,7 +8,7 @@ test, tests/test_safety_kernel.py, checks the command, the intervention kinds, a
 and details). The reasoning (why each limit keeps the vehicle safe) is in that module's
 docstring; the comments here only say where the layout or the code differs.
 
-One call, four arrays. (numba's dispatcher costs per argument: an empty kernel took
+One call, four arrays, passed as the parts of one (:func:`make_buffer`). (numba's dispatcher costs per argument: an empty kernel took
 0.20 us with one array argument, 0.37 with four, 0.64 with eight, warm, on this 2-core VM;
 SafetyFilter calls the compiled overload's own wrapper, ``entry_point``, which skips the
 type dispatch: 0.09 / 0.18 us, and much less than the dispatcher with cold caches.)
@@ -87,6 +87,7 @@ ID_SEG = 15
 # this call), then LAB_M rows (code, a, b), filled as labels are first seen (the caller
 # formats each once); when full it starts over from row 0.
 LAB_M = 64
+BUF_HDR = 4  # make_buffer's header: the lengths of fp, ip, inp, out (int64 bits)
 LAB_HDR = 3
 # flags added to the returned record count (see filter_kernel)
 RET_NEW_LABELS = 1 << 20
@@ -705,8 +706,42 @@ def _exact_projection(u0x, u0y, u0z, C, nc, amounts, vmax, vzmax):
     return False, u0x, u0y, u0z
 
 
+def make_buffer(fp, ip, n_inp: int, n_out: int) -> np.ndarray:
+    """The one float64 array :func:`filter_kernel` takes: ``BUF_HDR`` int64 lengths (fp,
+    ip, inp, out), then fp, ip (int64 bits), inp (n_inp) and out (n_out)."""
+    nf, ni = len(fp), len(ip)
+    buf = np.zeros(BUF_HDR + nf + ni + n_inp + n_out)
+    buf[:BUF_HDR].view(np.int64)[:] = (nf, ni, n_inp, n_out)
+    buf[BUF_HDR:BUF_HDR + nf] = fp
+    buf[BUF_HDR + nf:BUF_HDR + nf + ni].view(np.int64)[:] = ip
+    return buf
+
+
+def buffer_views(buf: np.ndarray):
+    """(fp, ip, inp, out): views of the parts of a :func:`make_buffer` array."""
+    nf, ni, n_inp, n_out = (int(x) for x in buf[:BUF_HDR].view(np.int64))
+    a = BUF_HDR
+    b = a + nf
+    c = b + ni
+    d = c + n_inp
+    return buf[a:b], buf[b:c].view(np.int64), buf[c:d], buf[d:d + n_out]
+
+
 @njit(cache=True)
-def filter_kernel(fp, ip, inp, out):
+def filter_kernel(buf):
+    """SafetyFilter.filter's arithmetic on the arrays of one :func:`make_buffer` array (one
+    argument: numba's wrapper unboxes each array argument, with a MemInfo allocated per
+    argument per call)."""
+    h = buf[:BUF_HDR].view(np.int64)
+    a = BUF_HDR
+    b = a + h[0]
+    c = b + h[1]
+    d = c + h[2]
+    return _filter(buf[a:b], buf[b:c].view(np.int64), buf[c:d], buf[d:d + h[3]])
+
+
+@njit(cache=True)
+def _filter(fp, ip, inp, out):
     """SafetyFilter.filter's arithmetic (see the module docstring for the arrays)."""
     wmax = fp[P_WMAX]
     vmax = fp[P_VMAX]
