@@ -24,15 +24,17 @@ Agent index a = scene * K + drone. Per policy step (10 Hz by default):
    closer than ``crash_distance_m``) and is *truncated* after ``episode_s``; either way it
    is reset inside ``step`` and ``info["final_obs"]`` / ``info["final_privileged"]`` hold
    the last observation of every agent before the reset (rows of other agents equal the
-   returned ones).
+   returned ones; in a step that reset no scene, ``final_obs`` is the returned array
+   itself and ``final_privileged`` None).
 
 The policy's observation comes from ``aircap.core.contracts.build_observation`` (the one
 implementation shared with the flight runtime). The critic's privileged vector is kept
 apart (:meth:`BatchedMocapEnv.privileged`), layout in :func:`privileged_fields`.
 
 Randomness: one ``numpy.random.SeedSequence(seed)`` spawns the person's, the resets' and
-the MoCap noise's Generators (the last on SFC64, which the MoCap kernels draw from
-inline: see ``aircap.task.mocap``); same seed and actions, same rollout, bit for bit.
+the MoCap noise's Generators (the last on SFC64: the fused MoCap pass takes one key a step
+from it, see ``aircap.task.mocap.scene_errors``); same seed and actions, same rollout, bit
+for bit.
 """
 
 from __future__ import annotations
@@ -317,7 +319,9 @@ class BatchedMocapEnv:
             agents = _per_agent(done_s, k)
             obs[agents] = self._observe(np.flatnonzero(done_s))
         else:
-            info["final_obs"] = obs.copy()
+            # nothing was reset: the last observation is the returned one (the same array,
+            # not a copy: 1 MB a step at 4096 x 2)
+            info["final_obs"] = obs
             info["final_privileged"] = None
         terminated = _per_agent(terminated_s, k)
         truncated = _per_agent(truncated_s, k)
