@@ -64,6 +64,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import weakref
 from collections.abc import Sequence
 from functools import partial
 from itertools import combinations
@@ -130,6 +131,41 @@ _iv_from = partial(_tuple_new, Intervention)
 def _iv(kind: str, amount: float, detail: str) -> Intervention:
     """Intervention(kind, amount, detail) without NamedTuple's Python-level __new__."""
     return _tuple_new(Intervention, (kind, amount, detail))
+
+
+# The compiled filters' record id -> kind and detail (the kernel returns (id, amount) per
+# record, see aircap.safety.kernel.ID_ALT), shared by every filter in the process: each
+# (kind, detail) whose detail is fixed (a speed limit, a fence segment, ...) has one id,
+# whatever the filter, so these lists and strings stay in cache across the filters of a
+# swarm or a bench; each filter also owns a block of LAB_M ids for its label table's rows
+# (a teammate's or the person's detail carries the state's age), reused after the filter
+# is collected. Bounded: distinct fixed details, plus a block per live filter.
+_TABLE_KINDS: list = []
+_TABLE_DETAILS: list = []
+_TABLE_IDS: dict[tuple[str, str], int] = {}
+_TABLE_FREE: list[int] = []  # blocks of collected filters
+_KIND_OF = _TABLE_KINDS.__getitem__
+_DETAIL_OF = _TABLE_DETAILS.__getitem__
+
+
+def _table_id(kind: str, detail: str) -> int:
+    """The shared id of a fixed (kind, detail)."""
+    i = _TABLE_IDS.get((kind, detail))
+    if i is None:
+        i = _TABLE_IDS[(kind, detail)] = len(_TABLE_KINDS)
+        _TABLE_KINDS.append(kind)
+        _TABLE_DETAILS.append(detail)
+    return i
+
+
+def _table_block(m: int) -> int:
+    """The first of m consecutive ids for one filter's label rows (filled as it goes)."""
+    if _TABLE_FREE:
+        return _TABLE_FREE.pop()
+    i = len(_TABLE_KINDS)
+    _TABLE_KINDS.extend([None] * m)
+    _TABLE_DETAILS.extend([None] * m)
+    return i
 
 
 def _t_out(now) -> float:
@@ -573,8 +609,7 @@ class SafetyFilter:
             # (with the state's age) is formatted when the kernel's label table first
             # holds it (_labels).
             n_lab = int(self._ip[K.I_ID_LAB])
-            kinds: list = [None] * (n_lab + K.LAB_M)
-            details: list = [None] * (n_lab + K.LAB_M)
+            gmap = self._ip[int(self._ip[K.I_GMAP]):int(self._ip[K.I_GMAP]) + n_lab]
             for code, kind, detail in (
                     (K.K_YAW, YAW_RATE, self._d_yaw), (K.K_VXY, SPEED_XY, self._d_vxy),
                     (K.K_VZ, SPEED_Z, self._d_vz), (K.K_POT, POTENTIAL, "repulsive push"),
@@ -582,19 +617,17 @@ class SafetyFilter:
                     (K.K_INFEASIBLE, INFEASIBLE, _D_INFEASIBLE),
                     (K.ID_ALT, ALTITUDE, "max altitude"),
                     (K.ID_ALT + 1, ALTITUDE, "min altitude")):
-                kinds[code] = kind
-                details[code] = detail
+                gmap[code] = _table_id(kind, detail)
             for i, sg in enumerate(self._segs):
-                kinds[K.ID_SEG + i] = FENCE
-                details[K.ID_SEG + i] = sg[8]
+                gmap[K.ID_SEG + i] = _table_id(FENCE, sg[8])
             i0 = int(self._ip[K.I_ID_CIRC])
             for k in range(len(self._excl_circles)):
-                kinds[i0 + k] = FENCE
-                details[i0 + k] = f"exclusion circle {k}"
-            self._kinds, self._details = kinds, details
-            self._kind_of, self._detail_of = kinds.__getitem__, details.__getitem__
+                gmap[i0 + k] = _table_id(FENCE, f"exclusion circle {k}")
+            # this filter's own rows for the labels (released when it is collected)
+            self._lab_gid = _table_block(K.LAB_M)
+            self._ip[K.I_LAB_GID] = self._lab_gid
+            weakref.finalize(self, _TABLE_FREE.append, self._lab_gid)
             self._lab = int(self._ip[K.I_LAB])
-            self._n_lab = n_lab
             self._lab_kinds = {float(K.K_SEP): SEPARATION, float(K.K_SEP_HARD): SEPARATION_HARD,
                                float(K.K_PERSON): PERSON}
             self._ret_flags = (K.RET_NEW_LABELS, K.RET_LABELS_OVERFLOW, K.LAB_M, K.LAB_HDR)
@@ -652,13 +685,12 @@ class SafetyFilter:
             return -2
         cnt, lo, wrapped = (int(x) for x in fp[lab:lab + hdr].tolist())
         rows = [*range(lo, m), *range(cnt)] if wrapped else range(lo, cnt)
-        kinds, details, lab_kinds, base = self._kinds, self._details, self._lab_kinds, \
-            self._n_lab
+        lab_kinds, base = self._lab_kinds, self._lab_gid
         for r in rows:
             code, a, b = fp[lab + hdr + 3 * r:lab + hdr + 3 * r + 3].tolist()
             kind = lab_kinds[code]
-            kinds[base + r] = kind
-            details[base + r] = (f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
+            _TABLE_KINDS[base + r] = kind
+            _TABLE_DETAILS[base + r] = (f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
                                  if kind is PERSON else f"teammate {int(a)} (age {b:.2f} s)")
         return n - new
 
@@ -740,8 +772,7 @@ class SafetyFilter:
             v = un(out)
             hx, hy, uz, wr = v[:4]
             ids = v[4::2]
-            ivs = list(map(_iv_from, zip(map(self._kind_of, ids), v[5::2],
-                                         map(self._detail_of, ids))))
+            ivs = list(map(_iv_from, zip(map(_KIND_OF, ids), v[5::2], map(_DETAIL_OF, ids))))
         elif n == 0:
             hx, hy, uz, wr = _UNPACK4(out)
             ivs = []

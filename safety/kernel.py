@@ -57,8 +57,8 @@ RC_W = 3  # cx, cy, r^2 (inside test circles)
 (I_HAS_FENCE, I_GNX, I_GNY, I_GOUT, I_HAS_INC, I_FMAX, I_SEG, I_CIRC, I_CELL_FLAG,
  I_CELL_SEG_PTR, I_CELL_SEG, I_CELL_CIRC_PTR, I_CELL_CIRC, I_N_EXC_C, I_EXC_C, I_N_EXC_P,
  I_EXC_P_PTR, I_N_INC_C, I_INC_C, I_N_INC_P, I_INC_P_PTR, I_EDGES, I_ID_SEG, I_ID_CIRC,
- I_ID_LAB, I_LAB) = range(26)
-I_N = 26
+ I_ID_LAB, I_LAB, I_GMAP, I_LAB_GID) = range(28)
+I_N = 28
 
 # ---------------------------------------------------------------- inp: the call's inputs
 (IN_NOW, IN_PX, IN_PY, IN_PZ, IN_VX, IN_VY, IN_VZ, IN_YAW, IN_HX, IN_HY, IN_HZ, IN_WR,
@@ -79,8 +79,10 @@ CON_W = 7  # nx, ny, nz, bound, kind code, label a, label b
 # tables of (kind, detail) (SafetyFilter builds the Interventions from them in C, with no
 # per-record Python code). Ids: the codes K_YAW .. K_INFEASIBLE whose detail is fixed are
 # their own ids; the altitude limits ID_ALT + (0 max, 1 min); fence segment i
-# ip[I_ID_SEG] + i; exclusion circle k ip[I_ID_CIRC] + k; a teammate's or the person's
-# label (which carries the state's age) ip[I_ID_LAB] + its row in the label table.
+# ip[I_ID_SEG] + i; exclusion circle k ip[I_ID_CIRC] + k (these "local" ids < ip[I_ID_LAB]).
+# The id written is ip[ip[I_GMAP] + local id] for those (the caller's map into tables it
+# may share between filters; packed as the identity), and ip[I_LAB_GID] + its row in the
+# label table for a teammate's or the person's label (which carries the state's age).
 ID_ALT = 13
 ID_SEG = 15
 # The label table, at fp[ip[I_LAB]:]: (count, first row inserted this call or -1, wrapped
@@ -190,6 +192,9 @@ def pack_params(k, extra, esc_slack, rotations, tilts, grid, segs, fence, inside
     ii[I_ID_CIRC] = ID_SEG + len(segs)
     ii[I_ID_LAB] = ID_SEG + len(segs) + len(circles)
     ii[I_LAB] = len(fl)
+    ii[I_GMAP] = len(ii)
+    ii += list(range(ii[I_ID_LAB]))
+    ii[I_LAB_GID] = ii[I_ID_LAB]
     fl += [0.0, -1.0, 0.0] + [0.0] * (3 * LAB_M)
     return np.array(fl, dtype=np.float64), np.array(ii, dtype=np.int64)
 
@@ -1123,19 +1128,21 @@ def _ids(fp, ip, out, n):
         o = OUT_REC + REC_W * i
         code = int(out[o])
         amount = out[o + 1]
-        if code == K_ALT:
-            rid = ID_ALT + int(out[o + 2])
-        elif code == K_FENCE_SEG:
-            rid = ip[I_ID_SEG] + int(out[o + 2])
-        elif code == K_FENCE_CIRC:
-            rid = ip[I_ID_CIRC] + int(out[o + 2])
-        elif code == K_SEP or code == K_SEP_HARD or code == K_PERSON:
+        if code == K_SEP or code == K_SEP_HARD or code == K_PERSON:
             r = _label_row(fp, lab, out[o], out[o + 2], out[o + 3])
             if r < 0:
                 return n + RET_LABELS_OVERFLOW
-            rid = ip[I_ID_LAB] + r
+            rid = ip[I_LAB_GID] + r
         else:
-            rid = code
+            if code == K_ALT:
+                local = ID_ALT + int(out[o + 2])
+            elif code == K_FENCE_SEG:
+                local = ip[I_ID_SEG] + int(out[o + 2])
+            elif code == K_FENCE_CIRC:
+                local = ip[I_ID_CIRC] + int(out[o + 2])
+            else:
+                local = code
+            rid = ip[ip[I_GMAP] + local]
         oi[OUT_REC + 2 * i] = rid
         out[OUT_REC + 2 * i + 1] = amount
     if fp[lab + 1] >= 0.0:

@@ -353,6 +353,44 @@ def test_more_labels_in_one_call_than_the_table_holds_is_reported():
     r = K._ids(fpa, ipa, out, m)
     assert r == m + K.RET_NEW_LABELS
     ids = out[K.OUT_REC:K.OUT_REC + 2 * m].view(np.int64)[0::2]
-    assert list(ids) == [int(ipa[K.I_ID_LAB]) + i for i in range(m)]
+    assert list(ids) == [int(ipa[K.I_LAB_GID]) + i for i in range(m)]
     assert np.all(out[K.OUT_REC + 1:K.OUT_REC + 2 * m:2] == 0.5)
     assert int(fpa[lab]) == m and int(fpa[lab + 1]) == 0
+
+
+def test_filters_share_the_fixed_details_and_keep_their_own_labels():
+    """The record id tables are shared by all compiled filters (filter._TABLE_*): two
+    filters with different fences give their own fence and teammate details, the same ids
+    for the same fixed details; a collected filter's label rows go to the next filter,
+    which formats its own labels there."""
+    import gc
+
+    box = Geofence(inclusion_polygons=(((-10, -10), (10, -10), (10, 10), (-10, 10)),),
+                   max_alt_m=20.0)
+    circ = Geofence(inclusion_circles=((0.0, 0.0, 12.0),), max_alt_m=20.0)
+    own = DroneState(0.0, 0, (9.0, 0.0, 5.0), (2.0, 0.0, 0.0))
+    cmd = VelocityCommand(0.0, (4.0, 0.0, 0.0), 0.0)
+    out, blocks, alive = {}, {}, []
+    for name, fence, age in (("box", box, 0.25), ("circ", circ, 0.3)):
+        fc, fp = pair(NOPF, fence)
+        mates = [(DroneState(0.0, 1, (9.0, 3.5, 5.0), (0.0, -2.0, 0.0)), age)]
+        a, b = fc.filter(0.0, own, cmd, mates, None), fp.filter(0.0, own, cmd, mates, None)
+        assert_same(a, b, name)
+        out[name] = {iv.kind: iv.detail for iv in a[1]}
+        blocks[name] = fc._lab_gid
+        alive.append(fc)
+    assert out["box"]["fence"].startswith("inclusion polygon 0")
+    assert out["circ"]["fence"].startswith("inclusion circle 0")
+    assert out["box"]["separation"] == "teammate 0 (age 0.25 s)"
+    assert out["circ"]["separation_hard"] == "teammate 0 (age 0.30 s)"
+    assert out["box"]["accel_shaping"] == out["circ"]["accel_shaping"]
+    assert list(filter_mod._TABLE_IDS).count(("accel_shaping", out["box"]["accel_shaping"])) == 1
+    assert len(set(blocks.values())) == 2  # (while both live)
+    del alive, fc, fp
+    gc.collect()
+    assert set(blocks.values()) <= set(filter_mod._TABLE_FREE)  # collected: rows free
+    fc, fp = pair(NOPF, None)
+    mates = [(DroneState(0.0, 1, (9.0, 3.5, 5.0), (0.0, -2.0, 0.0)), 0.35)]
+    a, b = fc.filter(0.0, own, cmd, mates, None), fp.filter(0.0, own, cmd, mates, None)
+    assert_same(a, b)
+    assert "teammate 0 (age 0.35 s)" in [iv.detail for iv in a[1]]
