@@ -576,6 +576,9 @@ class SafetyFilter:
         #: what filter() runs; "python" also where the compiled filter could not be set up.
         self.backend = "python"
         self._kernel = None
+        #: what filter() reads each call, in one attribute (kernel, buffer, inp, out,
+        #: teammate capacity): None on the Python path
+        self._hot = None
         if backend == "compiled":
             self._setup_compiled()
 
@@ -632,10 +635,13 @@ class SafetyFilter:
                                float(K.K_PERSON): PERSON}
             self._ret_flags = (K.RET_NEW_LABELS, K.RET_LABELS_OVERFLOW, K.LAB_M, K.LAB_HDR)
             self._kernel = K.filter_kernel
+            self._set_hot()
             self._warm_up()  # compiles, or loads from the cache, and checks one call
             self._kernel = _entry_point(K.filter_kernel)
+            self._set_hot()
         except Exception as e:  # never fail a flight's start-up for the fast path
             self._kernel = None
+            self._hot = None
             self.backend = "python"
             _log.warning("SafetyFilter: compiled filter unavailable (%s: %s); using the "
                          "Python filter", type(e).__name__, e)
@@ -653,6 +659,11 @@ class SafetyFilter:
                                 out_size(self._fmax, cap))
         self._fp, self._ip, self._inp, self._out = buffer_views(self._buf)
         self._cap = cap
+        self._set_hot()
+
+    def _set_hot(self) -> None:
+        self._hot = (self._kernel, self._buf, self._inp, self._out, self._cap) \
+            if self._kernel is not None else None
 
     def _warm_up(self) -> None:
         fence = self.fence
@@ -701,10 +712,10 @@ class SafetyFilter:
 
         The input checks below are _filter_python's, word for word (the same holds and
         ``invalid_count``); the arithmetic runs in aircap.safety.kernel."""
-        kernel = self._kernel
-        if kernel is None:
+        hot = self._hot
+        if hot is None:
             return self._filter_python(now, own, cmd, teammates, person)
-        inp = self._inp
+        kernel, buf, inp, out, cap = hot
         try:
             px, py, pz = own.position_enu_m
             vx, vy, vz = own.velocity_enu_m_s
@@ -725,7 +736,7 @@ class SafetyFilter:
                     ok = _isfinite(tp[0] + tp[1] + tp[2] + tv[0] + tv[1] + tv[2] + ta)
                     # the coincident split's side (by drone id, else by index)
                     first = own_id > tid if oint and tid.__class__ is int else nt % 2 == 0
-                    if nt < self._cap:
+                    if nt < cap:
                         _PACK_TM(inp, o, tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
                                  1.0 if first else 0.0)
                 nt += 1
@@ -744,7 +755,7 @@ class SafetyFilter:
                                            "or person)")
         # (now is a finite number here)
         t_out = now if now.__class__ is float or isinstance(now, (int, float)) else 0.0
-        if nt > self._cap:  # a bigger swarm than seen so far: grow, then pack again
+        if nt > cap:  # a bigger swarm than seen so far: grow, then pack again
             self._grow(nt)
             return self.filter(now, own, cmd, teammates, person)
         try:
@@ -757,8 +768,7 @@ class SafetyFilter:
         except (TypeError, ValueError, OverflowError, struct.error):
             # (a non-number position_std_m, where _filter_python raises)
             return self._hold(t_out, "malformed input")
-        out = self._out
-        n = kernel(self._buf)
+        n = kernel(buf)
         if n > 0:
             if n > 0xFFFF:  # (flags: new labels to format, or too many for the table)
                 n = self._labels(n)

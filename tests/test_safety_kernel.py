@@ -32,6 +32,7 @@ def pair(cfg, fence):
     c = SafetyFilter(cfg, fence)
     p = SafetyFilter(cfg, fence, backend="python")
     assert c.backend == "compiled", "the compiled filter did not set up (see the warning)"
+    assert c._hot is not None  # (what filter() runs the kernel with)
     assert p.backend == "python"
     return c, p
 
