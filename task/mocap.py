@@ -1486,6 +1486,7 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
         body_m = _k_body_m(joints, n, P[_PAD])
         cyaw = np.cos(yaw[n])
         syaw = np.sin(yaw[n])
+        det_any = False  # a view of this scene detects the person
         for k in range(kk):
             det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
                 P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
@@ -1525,6 +1526,7 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
             ray[k, 0] = rx
             ray[k, 1] = ry
             ray[k, 2] = rz
+            det_any = det_any or det
             base = _k_sigma_base(P, height, trunc, cos_v)
             if do_tri:
                 # detect_2d's pixels, then _k_triangulate's normalised coordinates.
@@ -1593,15 +1595,18 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                     ipq = 1.0 / (vp * vq)
                     f_pq[0, k, j] = vq * ipq
                     f_pq[1, k, j] = vp * ipq
-        if do_tri or do_mv:
+        if det_any and (do_tri or do_mv):
             for j in range(nj):
                 tj[0, j] = joints[n, j, 0]
                 tj[1, j] = joints[n, j, 1]
                 tj[2, j] = joints[n, j, 2]
+        if not det_any:  # no view detects the person: every joint missing, nothing to solve
+            for j in range(nj):
+                err[j] = missing
         if do_tri:
-            if kk == 2:
+            if det_any and kk == 2:
                 _tri_errors2(t_ok, t_xy, R, cam_pos, n, njp, tj, min_cond, missing, err)
-            else:
+            elif det_any:
                 _tri_sums(t_ok, t_xy, R, cam_pos, n, kk, njp, acc)
                 _solve_errors(acc, tj, njp, 2.0, min_cond, missing, err)
             s = 0.0
@@ -1609,9 +1614,9 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                 s += err[j]
             tri_j[n] = s / nj
         if do_mv:
-            if kk == 2:
+            if det_any and kk == 2:
                 _fusion_errors2(f_ok, f_x, f_pq, ray, njp, tj, missing, err)
-            else:
+            elif det_any:
                 _fusion_sums(f_ok, f_x, f_pq, ray, kk, njp, acc)
                 _solve_errors(acc, tj, njp, 1.0, -np.inf, missing, err)
             s = 0.0
