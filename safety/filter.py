@@ -710,51 +710,47 @@ class SafetyFilter:
                person: PersonEstimate | None) -> tuple[VelocityCommand, list[Intervention]]:
         """Return the safe command (heading frame, like ``cmd``) and the interventions.
 
-        The input checks below are _filter_python's, word for word (the same holds and
-        ``invalid_count``); the arithmetic runs in aircap.safety.kernel."""
+        The input checks are _filter_python's (the same holds and ``invalid_count``): its
+        sums here, which raise on a non-number (a malformed input goes to _filter_python
+        itself), their finiteness and the own state's plausibility in the kernel, which
+        runs the arithmetic (aircap.safety.kernel)."""
         hot = self._hot
         if hot is None:
             return self._filter_python(now, own, cmd, teammates, person)
         kernel, buf, inp, out, cap = hot
         try:
+            # Every attribute and value _filter_python reads, read and packed here; the
+            # sums are its checks' sums: they raise where it raises (a non-number), and the
+            # kernel checks that they are finite (and the own state plausible) itself.
             px, py, pz = own.position_enu_m
             vx, vy, vz = own.velocity_enu_m_s
             yaw = own.yaw_rad
             hx, hy, hz = cmd.velocity_heading_m_s
             wr = cmd.yaw_rate_rad_s
-            ok = _isfinite(now + px + py + pz + vx + vy + vz + yaw + hx + hy + hz + wr)
-            # One pass over the teammates, with the same checks in the same order as
-            # _filter_python (every attribute read; each sum only while all is finite),
-            # each packed into the kernel's input (IN_TM + TM_W j) as it is read.
+            _ = now + px + py + pz + vx + vy + vz + yaw + hx + hy + hz + wr
             own_id = own.drone_id
             oint = own_id.__class__ is int
             nt = 0
             o = _IN_TM_BYTES
-            for s, a in teammates:
+            for s, a in teammates:  # each into the kernel's input (IN_TM + TM_W j)
                 tp, tv, ta, tid = s.position_enu_m, s.velocity_enu_m_s, float(a), s.drone_id
-                if ok:
-                    ok = _isfinite(tp[0] + tp[1] + tp[2] + tv[0] + tv[1] + tv[2] + ta)
-                    # the coincident split's side (by drone id, else by index)
-                    first = own_id > tid if oint and tid.__class__ is int else nt % 2 == 0
-                    if nt < cap:
-                        _PACK_TM(inp, o, tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
-                                 1.0 if first else 0.0)
+                _ = tp[0] + tp[1] + tp[2] + tv[0] + tv[1] + tv[2] + ta
+                # the coincident split's side (by drone id, else by index)
+                first = own_id > tid if oint and tid.__class__ is int else nt % 2 == 0
+                if nt < cap:
+                    _PACK_TM(inp, o, tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
+                             1.0 if first else 0.0)
                 nt += 1
                 o += _TM_BYTES
             if person is not None:
                 pp, pv, pstd, pt = (person.position_enu_m, person.velocity_enu_m_s,
                                     person.position_std_m, person.t_s)
-                ok = ok and _isfinite(pp[0] + pp[1] + pp[2] + pv[0] + pv[1] + pv[2] + pt)
-            ok = ok and -1e6 < px < 1e6 and -1e6 < py < 1e6 and -1e6 < pz < 1e6 and \
-                vx * vx + vy * vy + vz * vz < 1e4
+                _ = pp[0] + pp[1] + pp[2] + pv[0] + pv[1] + pv[2] + pt
         except (TypeError, ValueError, AttributeError, IndexError, OverflowError,
                 struct.error):
-            return self._hold(_t_out(now), "malformed input")
-        if not ok:
-            return self._hold(_t_out(now), "non-finite input (own state, command, teammate "
-                                           "or person)")
-        # (now is a finite number here)
-        t_out = now if now.__class__ is float or isinstance(now, (int, float)) else 0.0
+            # Malformed: the Python filter's own checks decide the hold (it stops at the
+            # first non-finite value, so a malformed teammate after one may not count).
+            return self._filter_python(now, own, cmd, teammates, person)
         if nt > cap:  # a bigger swarm than seen so far: grow, then pack again
             self._grow(nt)
             return self.filter(now, own, cmd, teammates, person)
@@ -767,8 +763,9 @@ class SafetyFilter:
                 _PACK_OWN(inp, 0, now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr, 0.0, nt)
         except (TypeError, ValueError, OverflowError, struct.error):
             # (a non-number position_std_m, where _filter_python raises)
-            return self._hold(t_out, "malformed input")
+            return self._hold(_t_out(now), "malformed input")
         n = kernel(buf)
+        t_out = now if now.__class__ is float else _t_out(now)
         if n > 0:
             if n > 0xFFFF:  # (flags: new labels to format, or too many for the table)
                 n = self._labels(n)
@@ -786,8 +783,11 @@ class SafetyFilter:
         elif n == 0:
             hx, hy, uz, wr = _UNPACK4(out)
             ivs = []
-        else:  # absurd (finite but huge) inputs overflowed
+        elif n == -1:  # absurd (finite but huge) inputs overflowed
             return self._hold(t_out, "input values out of range")
+        else:  # (kernel.RET_INVALID)
+            return self._hold(_t_out(now), "non-finite input (own state, command, teammate or "
+                                     "person)")
         o = _new(VelocityCommand)  # skips the frozen __init__'s __setattr__ per field
         d = o.__dict__
         d["t_s"] = t_out

@@ -25,9 +25,10 @@ type dispatch: 0.09 / 0.18 us, and much less than the dispatcher with cold cache
   rewritten at the end as 2 per intervention (an int64 record id, see ``ID_ALT``, and
   the amount), then the kernel's scratch (its size from :func:`out_size`).
 
-The return value is the number of interventions (plus the ``RET_*`` flags), or -1 when
-the result overflowed (absurd but finite inputs): the caller holds then, as the Python
-filter does. No Python
+The return value is the number of interventions (plus the ``RET_*`` flags), -2
+(``RET_INVALID``) where the inputs fail the Python filter's checks (a non-finite sum, an
+implausible own state), or -1 when the result overflowed (absurd but finite inputs): the
+caller holds then, as the Python filter does. No Python
 objects; no array is allocated on the common path (the rare exact-projection and
 active-set paths allocate their few small ones).
 """
@@ -93,6 +94,7 @@ BUF_HDR = 4  # make_buffer's header: the lengths of fp, ip, inp, out (int64 bits
 LAB_HDR = 3
 # flags added to the returned record count (see filter_kernel)
 RET_NEW_LABELS = 1 << 20
+RET_INVALID = -2  # (returned alone) non-finite or implausible inputs: the caller holds
 RET_LABELS_OVERFLOW = 1 << 21
 
 
@@ -779,6 +781,23 @@ def _filter(fp, ip, inp, out):
     has_person = inp[IN_HAS_PERSON] != 0.0
     nt = int(inp[IN_NT])
     tm = inp[IN_TM:IN_TM + TM_W * nt].reshape((nt, TM_W))
+    pp0 = inp[IN_PP0]
+    pp1 = inp[IN_PP1]
+    pp2 = inp[IN_PP2]
+
+    # --- the input checks (filter._filter_python's: one isfinite over each sum, in the
+    # same order of additions; then the plausibility of the own state): -2 where they fail
+    ok = math.isfinite(now + px + py + pz + vx + vy + vz + yaw + hx + hy + hz + wr)
+    for j in range(nt):
+        if ok:
+            ok = math.isfinite(tm[j, 0] + tm[j, 1] + tm[j, 2] + tm[j, 3] + tm[j, 4] + tm[j, 5]
+                               + tm[j, 6])
+    if ok and has_person:
+        ok = math.isfinite(pp0 + pp1 + pp2 + inp[IN_PV0] + inp[IN_PV1] + inp[IN_PV2]
+                           + inp[IN_PT])
+    if not (ok and -1e6 < px < 1e6 and -1e6 < py < 1e6 and -1e6 < pz < 1e6 and
+            vx * vx + vy * vy + vz * vz < 1e4):
+        return RET_INVALID
 
     # scratch (layout: out_size)
     fmax = ip[I_FMAX]
@@ -824,9 +843,6 @@ def _filter(fp, ip, inp, out):
         n = _rec(out, n, K_VZ, abs(uz - z2), 0.0, 0.0)
         uz = z2
 
-    pp0 = inp[IN_PP0]
-    pp1 = inp[IN_PP1]
-    pp2 = inp[IN_PP2]
     # --- soft push: the reference's potential field
     if fp[P_POT_ON] != 0.0:
         nthr = fp[P_NTHR]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+from decimal import Decimal
 
 import numpy as np
 import pytest
@@ -153,12 +154,14 @@ def test_odd_values_inside_the_messages_give_the_same_hold():
         (0.0, own, cmd, [(mate, 0.1)], PersonEstimate(0.0, (3.0, 0.0))),
         (math.nan, own, cmd, [(DroneState(0.0, 1, ("a", 1.0, 5.0)), 0.1)], None),
         ("now", own, cmd, [], None),
+        (0.0, DroneState(0.0, 0, (Decimal(1), 0.0, 5.0)), cmd, [], None),  # no float +
+        (0.0, own, cmd, [(DroneState(0.0, 1, (1.0, 1.0, 5.0), (1j, 0.0, 0.0)), 0.1)], None),
         (True, own, cmd, [(mate, 1)], person),
     ]
     for args in cases:
         a, b = fc.filter(*args), fp.filter(*args)
         assert a[0] == b[0] and a[1] == b[1], args
-    assert fc.invalid_count == fp.invalid_count == 9
+    assert fc.invalid_count == fp.invalid_count == 11
 
 
 # ----------------------------------------------------------------- closed loop
