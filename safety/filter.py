@@ -49,9 +49,12 @@ thing. ``"python"`` (``_filter_python``, the reference) works on plain Python fl
 bench), with the heading<->world rotation written out inline (it is
 aircap.core.frames.heading_to_world / world_to_heading; a test checks they agree).
 ``"compiled"``, the default, does the same arithmetic in a numba kernel
-(aircap.safety.kernel) on arrays packed once at construction. The input checks (the
-holds, ``invalid_count``) and the building of the returned objects stay here, in
-Python, for both. The kernel is compiled, or loaded from numba's cache, by the
+(aircap.safety.kernel) on arrays packed once at construction; the wrapper packs the
+inputs (a malformed one goes to the Python filter, so the holds and ``invalid_count``
+are the same), the kernel checks them as the Python filter does and returns each
+intervention as a record id, which shared tables turn into the Intervention (without a
+Python-level step per record: in the bench's loop, building and dropping these objects
+was the largest part of a call). The kernel is compiled, or loaded from numba's cache, by the
 constructor's warm-up call, which is also checked against the Python filter, so a
 control tick never compiles. Where numba is missing or that fails, the filter logs a
 warning and runs the Python path. tests/test_safety_kernel.py checks that the two
