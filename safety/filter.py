@@ -67,6 +67,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import threading
 import weakref
 from collections.abc import Sequence
 from functools import partial
@@ -147,28 +148,31 @@ _TABLE_KINDS: list = []
 _TABLE_DETAILS: list = []
 _TABLE_IDS: dict[tuple[str, str], int] = {}
 _TABLE_FREE: list[int] = []  # blocks of collected filters
+_TABLE_LOCK = threading.Lock()  # (filters may be built in several threads)
 _KIND_OF = _TABLE_KINDS.__getitem__
 _DETAIL_OF = _TABLE_DETAILS.__getitem__
 
 
 def _table_id(kind: str, detail: str) -> int:
     """The shared id of a fixed (kind, detail)."""
-    i = _TABLE_IDS.get((kind, detail))
-    if i is None:
-        i = _TABLE_IDS[(kind, detail)] = len(_TABLE_KINDS)
-        _TABLE_KINDS.append(kind)
-        _TABLE_DETAILS.append(detail)
-    return i
+    with _TABLE_LOCK:
+        i = _TABLE_IDS.get((kind, detail))
+        if i is None:
+            i = _TABLE_IDS[(kind, detail)] = len(_TABLE_KINDS)
+            _TABLE_KINDS.append(kind)
+            _TABLE_DETAILS.append(detail)
+        return i
 
 
 def _table_block(m: int) -> int:
     """The first of m consecutive ids for one filter's label rows (filled as it goes)."""
-    if _TABLE_FREE:
-        return _TABLE_FREE.pop()
-    i = len(_TABLE_KINDS)
-    _TABLE_KINDS.extend([None] * m)
-    _TABLE_DETAILS.extend([None] * m)
-    return i
+    with _TABLE_LOCK:
+        if _TABLE_FREE:
+            return _TABLE_FREE.pop()
+        i = len(_TABLE_KINDS)
+        _TABLE_KINDS.extend([None] * m)
+        _TABLE_DETAILS.extend([None] * m)
+        return i
 
 
 def _t_out(now) -> float:
