@@ -739,20 +739,25 @@ class SafetyFilter:
             oint = own_id.__class__ is int
             nt = 0
             o = _IN_TM_BYTES
+            # (3-vectors unpacked: a longer one, which the Python filter takes, goes to it)
             for s, a in teammates:  # each into the kernel's input (IN_TM + TM_W j)
-                tp, tv, ta, tid = s.position_enu_m, s.velocity_enu_m_s, float(a), s.drone_id
-                _ = tp[0] + tp[1] + tp[2] + tv[0] + tv[1] + tv[2] + ta
+                t0, t1, t2 = s.position_enu_m
+                w0, w1, w2 = s.velocity_enu_m_s
+                ta = float(a)
+                tid = s.drone_id
+                _ = t0 + t1 + t2 + w0 + w1 + w2 + ta
                 # the coincident split's side (by drone id, else by index)
                 first = own_id > tid if oint and tid.__class__ is int else nt % 2 == 0
                 if nt < cap:
-                    _PACK_TM(inp, o, tp[0], tp[1], tp[2], tv[0], tv[1], tv[2], ta,
-                             1.0 if first else 0.0)
+                    _PACK_TM(inp, o, t0, t1, t2, w0, w1, w2, ta, 1.0 if first else 0.0)
                 nt += 1
                 o += _TM_BYTES
             if person is not None:
-                pp, pv, pstd, pt = (person.position_enu_m, person.velocity_enu_m_s,
-                                    person.position_std_m, person.t_s)
-                _ = pp[0] + pp[1] + pp[2] + pv[0] + pv[1] + pv[2] + pt
+                p0, p1, p2 = person.position_enu_m
+                q0, q1, q2 = person.velocity_enu_m_s
+                pstd = person.position_std_m
+                pt = person.t_s
+                _ = p0 + p1 + p2 + q0 + q1 + q2 + pt
         except (TypeError, ValueError, AttributeError, IndexError, OverflowError,
                 struct.error):
             # Malformed: the Python filter's own checks decide the hold (it stops at the
@@ -765,7 +770,7 @@ class SafetyFilter:
             # the own state, the command, the person (IN_HAS_PERSON ... IN_PT) and NT
             if person is not None:
                 _PACK_OWN_PERSON(inp, 0, now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr,
-                                 1.0, pp[0], pp[1], pp[2], pv[0], pv[1], pv[2], pstd, pt, nt)
+                                 1.0, p0, p1, p2, q0, q1, q2, pstd, pt, nt)
             else:
                 _PACK_OWN(inp, 0, now, px, py, pz, vx, vy, vz, yaw, hx, hy, hz, wr, 0.0, nt)
         except (TypeError, ValueError, OverflowError, struct.error):

@@ -157,6 +157,9 @@ def test_odd_values_inside_the_messages_give_the_same_hold():
         (0.0, DroneState(0.0, 0, (Decimal(1), 0.0, 5.0)), cmd, [], None),  # no float +
         (0.0, own, cmd, [(DroneState(0.0, 1, (1.0, 1.0, 5.0), (1j, 0.0, 0.0)), 0.1)], None),
         (True, own, cmd, [(mate, 1)], person),
+        # a 4-vector, which the Python filter reads the first 3 of (no hold in either)
+        (0.0, own, cmd, [(DroneState(0.0, 1, (1.0, 1.0, 5.0, 9.0)), 0.1)],
+         PersonEstimate(0.0, (3.0, 0.0, 4.0, 1.0))),
     ]
     for args in cases:
         a, b = fc.filter(*args), fp.filter(*args)
