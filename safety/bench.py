@@ -23,7 +23,9 @@ Timings, per drone per tick, in microseconds:
   (``time.thread_time_ns``) of each call in the closed loop. Time the thread spends
   preempted by other processes is not in it, so on a shared machine it is the filter's
   cost in place (cold caches included: the harness and the neighbours run between two
-  calls). It does include the clock reads themselves: ``timer_cpu_us_*`` is the cost of an
+  calls). The call builds its command and Interventions; the previous call's are released
+  by the harness before the timer starts (releasing them is the caller's, wherever it is
+  done with them). It does include the clock reads themselves: ``timer_cpu_us_*`` is the cost of an
   empty read pair taken the same way (a system call; on a loaded machine its tail is tens
   of microseconds), and under heavy load (see ``load_avg_1min``) the CPU time of the same
   code also grows (shared caches and cores), so quote it with the load.
@@ -307,6 +309,10 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
                 cmd = VelocityCommand(now, (c * wx + s * wy, -s * wx + c * wy, wz),
                                       float(ep.yaw_rate[i]))
                 if filtered:
+                    # The previous call's results are released here, before the timer: the
+                    # caller drops them wherever it is done with them (counted above), and
+                    # rebinding ``out, ivs`` would otherwise free them inside this timing.
+                    out = ivs = None
                     c0 = cpu()
                     t0 = perf()
                     out, ivs = ep.filt.filter(now, own, cmd, mates, person)
@@ -480,10 +486,13 @@ def run(args) -> int:
         perf = time.perf_counter_ns
         for i, (f, now, own, cmd, mates, person) in enumerate(recorded):
             best = 1 << 62
+            res = None
             for _ in range(3):  # best of 3: drops the preemptions a shared machine adds
+                res = None  # (released before the timer, as in the loop)
                 t0 = perf()
-                f.filter(now, own, cmd, mates, person)
+                res = f.filter(now, own, cmd, mates, person)
                 best = min(best, perf() - t0)
+            del res
             rt[i] = best
         gc.enable()
         total["replay_calls"] = len(recorded)
