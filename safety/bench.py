@@ -19,23 +19,27 @@ time, so 10,000 episodes take minutes, not hours.
 Timings, per drone per tick, in microseconds:
 
 - ``filter_us_p50`` / ``filter_us_p99`` / ``filter_us_max`` (the headline, and the figure
-  the issue's target ``p99 <= 50 us`` is judged on): the thread CPU time
-  (``time.thread_time_ns``) of each call in the closed loop. Time the thread spends
-  preempted by other processes is not in it, so on a shared machine it is the filter's
-  cost in place (cold caches included: the harness and the neighbours run between two
-  calls). The call builds its command and Interventions; the previous call's are released
-  by the harness before the timer starts (releasing them is the caller's, wherever it is
-  done with them). It does include the clock reads themselves: ``timer_cpu_us_*`` is the cost of an
-  empty read pair taken the same way (a system call; on a loaded machine its tail is tens
-  of microseconds), and under heavy load (see ``load_avg_1min``) the CPU time of the same
-  code also grows (shared caches and cores), so quote it with the load.
+  the issue's target ``p99 <= 50 us`` is judged on): each call's own running time in the
+  closed loop, cold caches included (the harness and the neighbours run between two
+  calls). Each call is timed by two clocks: the wall clock (``perf_counter_ns``, a vDSO
+  read of ~30 ns, just around the call) and the thread's CPU time (``thread_time_ns``,
+  read just outside those: a system call, ~2 us a read on this VM, and its tail is tens
+  of microseconds under load: ``timer_cpu_us_*`` is an empty read pair taken the same
+  way). The headline is the wall time, except for calls during which the thread was
+  descheduled (wall time more than ``PREEMPTED_US`` = 5 us above the CPU time, counted in
+  ``preempted_calls``), which count their CPU time: another process's time slice is not
+  the filter's cost. ``filter_cpu_us_*`` is the CPU time of every call (the system
+  clock's own cost inside). The call builds its command and Interventions; the previous
+  call's are released by the harness before the timer starts (releasing them is the
+  caller's, wherever it is done with them). Under heavy load (see ``load_avg_1min``) the
+  same code also runs slower (shared caches and cores), so quote it with the load.
 - ``reference_us_p50`` / ``reference_us_p99``: a fixed amount of plain arithmetic
   (``reference_work_us``: ~10 us warm, best of 20) timed the same way among the calls
   (every 37th): the tail this machine's noise alone gives a constant job of about the
-  filter's size. On the shared 2-core VM a constant 10 us job reads p50 ~18 us and p99
-  ~50 us in this loop, so the filter's p99 there is mostly the machine's.
-- ``filter_wall_us_*``: the wall time of the same calls (includes preemption: what a loop
-  on this machine waited, now).
+  filter's size. On the shared 2-core VM a constant 10 us job reads p50 11-17 us and p99
+  37-50 us in this loop, depending on the host's phase.
+- ``filter_wall_us_*``: the wall time of every call (preemption included: what a loop on
+  this machine waited, now).
 - ``filter_replay_us_*``: a sample of the recorded calls replayed back to back, best of 3
   wall times (warm caches, no preemption): the floor of the filter's own cost.
 
@@ -82,6 +86,16 @@ def _calibrate_reference(target_us: float = 10.0) -> int:
         best = min(_timed_ns(_reference_work, n) for _ in range(5))
         n = max(10, int(n * target_us * 1e3 / max(best, 1)))
     return n
+
+
+#: A call whose wall time exceeds its thread CPU time by more than this was descheduled
+#: (the CPU-time interval holds the wall one, so otherwise wall <= CPU time).
+PREEMPTED_US = 5.0
+
+
+def _preempted(wall_us: np.ndarray, cpu_us: np.ndarray) -> np.ndarray:
+    """Which calls the thread was descheduled during (their wall time is not theirs)."""
+    return wall_us - cpu_us > PREEMPTED_US
 
 
 def _timed_ns(f, n) -> int:
@@ -330,8 +344,10 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
                             timer_times.append(cpu() - c0)
                         if ref_n and ncall % 37 == 18:  # the fixed reference, likewise
                             c0 = cpu()
+                            t0 = perf()
                             _reference_work(ref_n)
-                            ref_times.append(cpu() - c0)
+                            t1 = perf()
+                            ref_times.append((t1 - t0, cpu() - c0))
                     ncall += 1
                     for iv in ivs:
                         kinds[iv.kind] = kinds.get(iv.kind, 0) + 1
@@ -386,7 +402,7 @@ def run_batch(episodes: list[Episode], steps: int, cfg: SafetyConfig, rng: np.ra
         res["_times_ns"] = times[:ncall]
         res["_cpu_times_ns"] = cpu_times[:ncall]
         res["_timer_ns"] = np.array(timer_times, dtype=np.int64)
-        res["_ref_ns"] = np.array(ref_times, dtype=np.int64)
+        res["_ref_ns"] = np.array(ref_times, dtype=np.int64).reshape(-1, 2)  # (wall, CPU)
     return res
 
 
@@ -454,14 +470,23 @@ def run(args) -> int:
     # one with --only-batch to look at it.
     total["bad_episodes"] = bad
     if times:
-        # The headline (and the target's figure): thread CPU time of each call in the loop,
-        # which preemption by other processes does not inflate (see the module docstring).
         ct = np.concatenate(cpu_times) / 1000.0
-        total["filter_us_p50"] = float(np.percentile(ct, 50))
-        total["filter_us_p99"] = float(np.percentile(ct, 99))
-        total["filter_us_max"] = float(ct.max())
-        # wall time of the same calls: what a loop on this machine, now, waited
         t = np.concatenate(times) / 1000.0
+        # The headline (and the target's figure): each call's own running time, from the
+        # wall clock (a vDSO read, ~30 ns) where the thread ran throughout, from the thread
+        # CPU time (a system call each read, ~2 us here) where it was descheduled: see the
+        # module docstring.
+        pre = _preempted(t, ct)
+        own = np.where(pre, ct, t)
+        total["filter_us_p50"] = float(np.percentile(own, 50))
+        total["filter_us_p99"] = float(np.percentile(own, 99))
+        total["filter_us_max"] = float(own.max())
+        total["preempted_calls"] = int(pre.sum())
+        # the thread CPU time of the same calls (the syscall clock's cost included)
+        total["filter_cpu_us_p50"] = float(np.percentile(ct, 50))
+        total["filter_cpu_us_p99"] = float(np.percentile(ct, 99))
+        total["filter_cpu_us_max"] = float(ct.max())
+        # wall time of the same calls: what a loop on this machine, now, waited
         total["filter_wall_us_p50"] = float(np.percentile(t, 50))
         total["filter_wall_us_p99"] = float(np.percentile(t, 99))
         total["filter_wall_us_max"] = float(t.max())
@@ -469,8 +494,9 @@ def run(args) -> int:
         if len(tt):
             total["timer_cpu_us_p50"] = float(np.percentile(tt, 50))
             total["timer_cpu_us_p99"] = float(np.percentile(tt, 99))
-        rf = np.concatenate(ref_times) / 1000.0 if ref_times else np.zeros(0)
+        rf = np.concatenate(ref_times) / 1000.0 if ref_times else np.zeros((0, 2))
         if len(rf):
+            rf = np.where(_preempted(rf[:, 0], rf[:, 1]), rf[:, 1], rf[:, 0])  # as above
             # A fixed ~10 us of arithmetic timed the same way among the calls: the tail
             # this machine gives a constant job of about the filter's size.
             total["reference_work_us"] = min(_timed_ns(_reference_work, ref_n)

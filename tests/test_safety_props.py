@@ -420,6 +420,23 @@ def test_bench_command_prints_the_figures(capsys):
     # the calls (its in-loop figures can only be above its warm cost, up to rounding)
     assert 2.0 < out["reference_work_us"] < 100.0
     assert out["reference_us_p99"] >= out["reference_us_p50"] > 0.0
+    # the headline: wall time where the thread ran throughout, else CPU time; the two
+    # clocks' own figures alongside
+    assert 0 <= out["preempted_calls"] <= out["drone_ticks"]
+    assert out["filter_us_p50"] <= max(out["filter_cpu_us_p50"], out["filter_wall_us_p50"])
+    assert out["filter_cpu_us_p99"] >= out["filter_cpu_us_p50"] > 0.0
     assert main(["bench", "safety", "--episodes", "2", "--steps", "30", "--unfiltered"]) == 0
     text = capsys.readouterr().out
     assert "fence_breaches:" in text and "filter_us_p99" not in text
+
+
+def test_bench_takes_cpu_time_only_for_descheduled_calls():
+    import numpy as np
+
+    from aircap.safety import bench
+
+    wall = np.array([10.0, 12.0, 900.0, 14.0])
+    cpu = np.array([11.5, 13.6, 12.0, 15.0])  # (the CPU interval holds the wall one)
+    pre = bench._preempted(wall, cpu)
+    assert pre.tolist() == [False, False, True, False]
+    assert np.where(pre, cpu, wall).tolist() == [10.0, 12.0, 12.0, 14.0]
