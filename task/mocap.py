@@ -1303,7 +1303,10 @@ def _tri_errors2(t_ok, t_xy, R, cam_pos, n, njp, tj, min_cond, missing, err):
 @njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
 def _fusion_errors2(f_ok, f_x, f_pq, ray, njp, tj, missing, err):
     """err[j]: joint j's multi-view fusion error from two views (_k_fuse's information
-    sums; ``missing`` where neither view has the joint or it is not finite)."""
+    sums; ``missing`` where neither view has the joint or it is not finite). The solve is
+    written out as in _tri_errors2 and _solve_error on purpose: with a call to
+    _solve_error (inline="always") inside this loop, LLVM left it scalar (measured: no
+    ymm instruction), and this loop is the point of the function."""
     ad0, ad1, ad2 = ray[0, 0], ray[0, 1], ray[0, 2]
     bd0, bd1, bd2 = ray[1, 0], ray[1, 1], ray[1, 2]
     for j in range(njp):
