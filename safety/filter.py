@@ -175,6 +175,20 @@ def _table_block(m: int) -> int:
         return i
 
 
+def _speed_limits(ux: float, uy: float, uz: float, vmax: float, vzmax: float):
+    """The horizontal and vertical speed limits on a command, without a record (the
+    callers record them where they apply first); kernel._speed_limits is the same."""
+    sp = math.hypot(ux, uy)
+    if sp > vmax:
+        ux *= vmax / sp
+        uy *= vmax / sp
+    if uz > vzmax:
+        uz = vzmax
+    elif uz < -vzmax:
+        uz = -vzmax
+    return ux, uy, uz
+
+
 def _t_out(now) -> float:
     """The time stamp of the command returned for ``now``: 0.0 where it is no finite
     number."""
@@ -1284,14 +1298,7 @@ class SafetyFilter:
         if shaped > 0.0:
             out.append(_iv(ACCEL, shaped, _D_ACCEL))
         # the speed limits hold after the push, and when the vehicle is already faster
-        sp = math.hypot(ux, uy)
-        if sp > vmax:
-            ux *= vmax / sp
-            uy *= vmax / sp
-        if uz > vzmax:
-            uz = vzmax
-        elif uz < -vzmax:
-            uz = -vzmax
+        ux, uy, uz = _speed_limits(ux, uy, uz, vmax, vzmax)
 
         if not cons:
             return self._finish(t_out, ux, uy, uz, wr, cy, sy, out)
@@ -1341,14 +1348,7 @@ class SafetyFilter:
                     break
             if it < passes:
                 # Re-apply the speed limits between passes (the half-spaces come last).
-                sp = math.hypot(ux, uy)
-                if sp > vmax:
-                    ux *= vmax / sp
-                    uy *= vmax / sp
-                if uz > vzmax:
-                    uz = vzmax
-                elif uz < -vzmax:
-                    uz = -vzmax
+                ux, uy, uz = _speed_limits(ux, uy, uz, vmax, vzmax)
         worst = 0.0
         if moved:  # (else the last pass found every limit met)
             for nx, ny, nz, b, _k, _l in cons:
