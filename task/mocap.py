@@ -523,8 +523,10 @@ def _params(cfg: MocapModelConfig, camera: CameraConfig) -> np.ndarray:
 
 
 @njit(cache=True, fastmath={"contract", "arcp"}, inline="always")
-def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl):
-    """Geometry of view (n, k); per-joint outputs into the (J, .) scratch arrays.
+def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl,
+            all_hide):
+    """Geometry of view (n, k); per-joint outputs into the (J, .) scratch arrays (phide and
+    occl only for a detected view unless ``all_hide``).
 
     Returns (detected, height_px, trunc, cos_v, sin_v, range_m, ray_x, ray_y, ray_z,
     n_view, d_px): the last two are the environment's centering quantities, as
@@ -620,15 +622,18 @@ def _k_view(P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide
     else:
         cos_v = cyaw
         sin_v = -syaw
-    steep = P[_HEL_ON] != 0.0 and dz * P[_HEL_C] >= dh * P[_HEL_S]
-    hlo = P[_HLO]
-    inv_span = 1.0 / (P[_HHI] - hlo)
-    for j in range(nj):
-        s = cos_v * _N_FWD_K[j] + sin_v * _N_LEFT_K[j]
-        t = min(max((-s - hlo) * inv_span, 0.0), 1.0)
-        phide[j] = 0.0 if steep else t * t * (3.0 - 2.0 * t)
-        o = min(max(-s, 0.0), 1.0)
-        occl[j] = o * o
+    # the self-occlusion terms (every view's with ``all_hide``; else only a detected
+    # view's, the only ones its callers read)
+    if detected or all_hide:
+        steep = P[_HEL_ON] != 0.0 and dz * P[_HEL_C] >= dh * P[_HEL_S]
+        hlo = P[_HLO]
+        inv_span = 1.0 / (P[_HHI] - hlo)
+        for j in range(nj):
+            s = cos_v * _N_FWD_K[j] + sin_v * _N_LEFT_K[j]
+            t = min(max((-s - hlo) * inv_span, 0.0), 1.0)
+            phide[j] = 0.0 if steep else t * t * (3.0 - 2.0 * t)
+            o = min(max(-s, 0.0), 1.0)
+            occl[j] = o * o
     inv = 1.0 / max(rng_m, 1e-12)
     return (detected, height, trunc, cos_v, sin_v, rng_m, -dx * inv, -dy * inv, -dz * inv,
             n_view, d_px)
@@ -670,7 +675,8 @@ def _k_detect(P, joints, cam_pos, R, yaw, noise, u01, uv_out, vis_out):
         syaw = np.sin(yaw[n])
         for k in range(kk):
             det, height, trunc, cos_v, _, _, _, _, _, _, _ = _k_view(
-                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
+                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl,
+                False)
             base = _k_sigma_base(P, height, trunc, cos_v)
             for j in range(nj):
                 vis = inimg[j] and det and not (u01[n, k, j] < phide[j])
@@ -699,7 +705,8 @@ def _k_single(P, joints, cam_pos, R, yaw, z_root, z_art, est, valid, sp, sq, ray
         syaw = np.sin(yaw[n])
         for k in range(kk):
             det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
-                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
+                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl,
+                True)  # (sp and sq of every joint, detected or not)
             ray[n, k, 0] = rx
             ray[n, k, 1] = ry
             ray[n, k, 2] = rz
@@ -1492,7 +1499,8 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
         det_any = False  # a view of this scene detects the person
         for k in range(kk):
             det, height, trunc, cos_v, sin_v, rng_m, rx, ry, rz, n_view, d_pxv = _k_view(
-                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl)
+                P, joints, n, cam_pos, R, k, cyaw, syaw, body_m, uv, z, inimg, phide, occl,
+                False)
             # Only a detected view's noise is used (every term below reads it behind
             # ``inimg[j] and det``), so only a detected view draws (see _seed_view).
             if det and inline and (do_sv or do_tri or do_mv):
@@ -1530,6 +1538,12 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
             ray[k, 1] = ry
             ray[k, 2] = rz
             det_any = det_any or det
+            if not det and not do_sv:
+                # no term has this view's joints (the same flags as the loops below give)
+                for j in range(nj):
+                    t_ok[k, j] = False
+                    f_ok[k, j] = False
+                continue
             base = _k_sigma_base(P, height, trunc, cos_v)
             if do_tri:
                 # detect_2d's pixels, then _k_triangulate's normalised coordinates.
