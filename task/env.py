@@ -22,10 +22,12 @@ Agent index a = scene * K + drone. Per policy step (10 Hz by default):
    needs it.
 6. A scene *terminates* on a crash (two drones, or a drone and a joint of the person,
    closer than ``crash_distance_m``) and is *truncated* after ``episode_s``; either way it
-   is reset inside ``step`` and ``info["final_obs"]`` / ``info["final_privileged"]`` hold
-   the last observation of every agent before the reset (rows of other agents equal the
-   returned ones; in a step that reset no scene, ``final_obs`` is the returned array
-   itself and ``final_privileged`` None).
+   is reset inside ``step``; ``info["final_obs"]`` holds the last observation of every
+   agent before the reset (rows of other agents equal the returned ones) and
+   ``info["final_privileged"]`` the privileged vector of the ended scenes' agents before
+   the reset (rows of other agents NaN: ``privileged()`` gives theirs); in a step that
+   reset no scene, ``final_obs`` is the returned array itself and ``final_privileged``
+   None.
 
 The policy's observation comes from ``aircap.core.contracts.build_observation`` (the one
 implementation shared with the flight runtime). The critic's privileged vector is kept
@@ -314,7 +316,12 @@ class BatchedMocapEnv:
         }
         if done_s.any():
             info["final_obs"] = obs.copy()
-            info["final_privileged"] = self.privileged()
+            # the ended scenes' rows only (a PPO bootstraps from those alone; the full
+            # vector is ~0.6 ms at 4096 x 2, in most steps of a crash-heavy batch)
+            done_idx = np.flatnonzero(done_s)
+            fp = np.full((self.num_agents, self.priv_dim), np.nan, dtype=np.float32)
+            fp[_per_agent_rows(done_idx, k)] = self.privileged(done_idx)
+            info["final_privileged"] = fp
             self._reset_scenes(done_s)
             agents = _per_agent(done_s, k)
             obs[agents] = self._observe(np.flatnonzero(done_s))
@@ -599,30 +606,40 @@ class BatchedMocapEnv:
                                 nbr_pos, nbr_yaw)
         return obs.astype(np.float32)
 
-    def privileged(self) -> np.ndarray:
-        """(A, priv_dim) float32 critic input; layout in :func:`privileged_fields`."""
-        n, k = self.num_scenes, self.num_drones
+    def privileged(self, scenes: np.ndarray | None = None) -> np.ndarray:
+        """(A, priv_dim) float32 critic input; layout in :func:`privileged_fields`. With
+        ``scenes`` (indices), only the rows of those scenes' agents, in that order (each
+        scene's rows depend on that scene alone: the same numbers)."""
+        k = self.num_drones
         # the joints of the last evaluation while the state has not moved since
         joints = self._eval_joints
         if joints is None:
             joints = np.ascontiguousarray(self.person.joints())
+        pos, yaw, steps = self.pos, self.yaw, self.steps
+        p_pos, p_vel, p_yaw = self.person.position, self.person.velocity, self.person.yaw
+        cs = self._cs
+        if scenes is not None:
+            joints, pos, yaw, steps = joints[scenes], pos[scenes], yaw[scenes], steps[scenes]
+            p_pos, p_vel, p_yaw = p_pos[scenes], p_vel[scenes], p_yaw[scenes]
+            cs = cs[scenes]
+        n = pos.shape[0]
         if self.use_kernels:
             out = np.empty((n * k, self.priv_dim), dtype=np.float32)
-            args = (joints, self.pos, self.yaw, self.person.position, self.person.velocity,
-                    self.person.yaw, self.steps, float(self.episode_steps), out)
-            kern.privileged(*args, self._cs)
+            args = (joints, pos, yaw, p_pos, p_vel, p_yaw, steps, float(self.episode_steps),
+                    out)
+            kern.privileged(*args, cs)
             return out
-        rel = joints[:, None, :, :] - self.pos[:, :, None, :]  # (N, K, 14, 3)
-        rel_h = world_to_heading(rel, self.yaw[:, :, None]).reshape(n, k, -1)
+        rel = joints[:, None, :, :] - pos[:, :, None, :]  # (N, K, 14, 3)
+        rel_h = world_to_heading(rel, yaw[:, :, None]).reshape(n, k, -1)
         order = np.array([[i] + [j for j in range(k) if j != i] for i in range(k)])
-        dp = (self.pos - self.person.position[:, None, :])[:, order]  # (N, K, K, 3)
-        yy = self.yaw[:, order]  # (N, K, K)
+        dp = (pos - p_pos[:, None, :])[:, order]  # (N, K, K, 3)
+        yy = yaw[:, order]  # (N, K, K)
         cs = np.stack([np.cos(yy), np.sin(yy)], axis=-1)  # (N, K, K, 2)
-        pv = np.broadcast_to(self.person.velocity[:, None, :], (n, k, 3))
+        pv = np.broadcast_to(p_vel[:, None, :], (n, k, 3))
         pyaw = np.broadcast_to(
-            np.stack([np.cos(self.person.yaw), np.sin(self.person.yaw)], -1)[:, None], (n, k, 2)
+            np.stack([np.cos(p_yaw), np.sin(p_yaw)], -1)[:, None], (n, k, 2)
         )
-        tf = np.broadcast_to((self.steps / self.episode_steps)[:, None, None], (n, k, 1))
+        tf = np.broadcast_to((steps / self.episode_steps)[:, None, None], (n, k, 1))
         out = np.concatenate(
             [rel_h, dp.reshape(n, k, -1), cs.reshape(n, k, -1), pv, pyaw, tf], axis=-1
         )
@@ -640,6 +657,11 @@ def _per_agent(x, k):
     for j in range(k):
         out[:, j] = x
     return out.reshape(-1)
+
+
+def _per_agent_rows(scenes, k):
+    """The agent indices of ``scenes`` (indices), each scene's K agents in order."""
+    return (scenes[:, None] * k + np.arange(k)).reshape(-1)
 
 
 def _limit_velocity(cmd, max_xy, max_z):

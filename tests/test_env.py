@@ -164,11 +164,44 @@ def test_truncation_auto_resets_and_keeps_final_obs():
     assert info["final_obs"].shape == obs.shape
     assert not np.array_equal(info["final_obs"], obs)  # obs is the fresh episode's
     assert info["final_privileged"].shape == (2, env.priv_dim)
+    assert np.isfinite(info["final_privileged"]).all()  # every scene ended
     assert (env.steps == 0).all()
     # Fresh start: drones back on the 8 m circle at 8 m.
     rel = env.pos[:, 0, :2] - env.person.position[:, :2]
     np.testing.assert_allclose(np.hypot(*rel.T), 8.0)
     np.testing.assert_allclose(env.pos[..., 2], 8.0)
+
+
+@pytest.mark.parametrize("use_kernels", [True, False])
+def test_final_privileged_holds_the_ended_scenes_rows_before_the_reset(use_kernels):
+    # some scenes end (three at their time limit): their agents' rows are the full
+    # privileged vector of the state before the reset (captured as the reset starts), the
+    # other rows NaN; privileged(scenes) gives the rows of those scenes
+    cfg = make_config("2.3", episode_s=30.0)
+    env = BatchedMocapEnv(cfg, 8, 3, use_kernels=use_kernels)
+    env.reset()
+    captured = []
+    reset = env._reset_scenes
+
+    def spy(done):
+        captured.append(env.privileged())
+        reset(done)
+
+    env._reset_scenes = spy
+    a = np.random.default_rng(1).uniform(-1, 1, (env.num_agents, env.act_dim))
+    obs, r, te, tr, info = env.step(a * cfg.action.high)
+    assert not info["done_scenes"].any() and info["final_privileged"] is None
+    env.steps[[1, 4, 5]] = env.episode_steps - 1
+    obs, r, te, tr, info = env.step(a * cfg.action.high)
+    done = info["done_scenes"]
+    assert done[[1, 4, 5]].all() and not done[[0, 2, 3, 6, 7]].any()
+    fp = info["final_privileged"]
+    agents = np.repeat(done, env.num_drones)
+    assert np.isnan(fp[~agents]).all()
+    np.testing.assert_array_equal(fp[agents], captured[0][agents])
+    idx = np.array([6, 0, 3])
+    rows = (idx[:, None] * env.num_drones + np.arange(env.num_drones)).reshape(-1)
+    np.testing.assert_array_equal(env.privileged(idx), env.privileged()[rows])
 
 
 def test_crash_terminates_scene():

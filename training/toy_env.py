@@ -130,7 +130,10 @@ class ToyEnv:
         info: dict = {"distance_m": d.reshape(-1).astype(np.float32)}
         if done_s.any():
             info["final_obs"] = self._obs()
-            info["final_privileged"] = self.privileged()
+            # the ended scenes' agents' rows (others NaN), as BatchedMocapEnv gives them
+            fp = self.privileged()
+            fp[~np.repeat(done_s, self.num_drones)] = np.nan
+            info["final_privileged"] = fp
             self._reset_scenes(done_s)
         k = self.num_drones
         return (self._obs(), reward.astype(np.float32), np.repeat(term_s, k),
