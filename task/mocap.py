@@ -1547,16 +1547,16 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
             base = _k_sigma_base(P, height, trunc, cos_v)
             if do_tri:
                 # detect_2d's pixels, then _k_triangulate's normalised coordinates.
+                # every joint, branch-free (bitwise ands of the flags: the loop
+                # vectorises); phase 2 reads only the joints that are ok
                 for j in range(nj):
-                    ok = inimg[j] and det and not (d_u[j] < phide[j])
-                    if ok:
-                        sig = base * (1.0 + pxo * occl[j])
-                        u = uv[j, 0] + sig * d_nz[2 * j]
-                        v = uv[j, 1] + sig * d_nz[2 * j + 1]
-                        ok = np.isfinite(u) and np.isfinite(v)
-                        t_xy[0, k, j] = (u - cx) * ifx
-                        t_xy[1, k, j] = (v - cy) * ify
-                    t_ok[k, j] = ok
+                    sig = base * (1.0 + pxo * occl[j])
+                    u = uv[j, 0] + sig * d_nz[2 * j]
+                    v = uv[j, 1] + sig * d_nz[2 * j + 1]
+                    t_xy[0, k, j] = (u - cx) * ifx
+                    t_xy[1, k, j] = (v - cy) * ify
+                    t_ok[k, j] = (inimg[j] & det & (not (d_u[j] < phide[j]))
+                                  & np.isfinite(u) & np.isfinite(v))
             if not (do_sv or do_mv):
                 continue
             # _k_single's error model for this view.
@@ -1596,10 +1596,10 @@ def _k_scene_errors(P, joints, cam_pos, R, yaw, w, missing, min_cond, do_sv, do_
                 e1 = sig_lat * (z1 - zp * ry) + (sig_depth * zp) * ry
                 e2 = sig_lat * (z2 - zp * rz) + (sig_depth * zp) * rz
                 for j in range(nj):
-                    ok = inimg[j] and det
-                    f_ok[k, j] = ok
-                    if not ok:
-                        continue
+                    f_ok[k, j] = inimg[j] and det
+                # every joint, branch-free (so that the loop vectorises): phase 2 reads
+                # only the joints that are ok
+                for j in range(nj):
                     art = art0 * (1.0 + svo * occl[j])
                     f_x[0, k, j] = joints[n, j, 0] + e0 + art * m_nz[3 + 3 * j]
                     f_x[1, k, j] = joints[n, j, 1] + e1 + art * m_nz[4 + 3 * j]
