@@ -683,7 +683,9 @@ class SafetyFilter:
         self._set_hot()
 
     def _set_hot(self) -> None:
-        self._hot = (self._kernel, self._buf, self._inp, self._out, self._cap) \
+        # (the kernel takes the buffer's address: self._buf keeps it alive, and _grow
+        # makes a new tuple with the new buffer's)
+        self._hot = (self._kernel, self._buf.ctypes.data, self._inp, self._out, self._cap) \
             if self._kernel is not None else None
 
     def _warm_up(self) -> None:
@@ -738,7 +740,7 @@ class SafetyFilter:
         hot = self._hot
         if hot is None:
             return self._filter_python(now, own, cmd, teammates, person)
-        kernel, buf, inp, out, cap = hot
+        kernel, addr, inp, out, cap = hot
         try:
             # Every attribute and value _filter_python reads, read and packed here; the
             # sums are its checks' sums: they raise where it raises (a non-number), and the
@@ -790,7 +792,7 @@ class SafetyFilter:
         except (TypeError, ValueError, OverflowError, struct.error):
             # (a non-number position_std_m, where _filter_python raises)
             return self._hold(_t_out(now), "malformed input")
-        n = kernel(buf)
+        n = kernel(addr)
         t_out = now if now.__class__ is float else _t_out(now)
         if n > 0:
             if n > 0xFFFF:  # (flags: new labels to format, or too many for the table)
@@ -804,8 +806,8 @@ class SafetyFilter:
                 un = _UNPACKS[n] = struct.Struct("4d" + "qd" * n).unpack_from
             v = un(out)
             hx, hy, uz, wr = v[:4]
-            ids = v[4::2]
-            ivs = list(map(_iv_from, zip(map(_KIND_OF, ids), v[5::2], map(_DETAIL_OF, ids))))
+            ivs = [_tuple_new(Intervention, (_TABLE_KINDS[i], a, _TABLE_DETAILS[i]))
+                   for i, a in zip(v[4::2], v[5::2])]
         elif n == 0:
             hx, hy, uz, wr = _UNPACK4(out)
             ivs = []

@@ -8,10 +8,15 @@ test, tests/test_safety_kernel.py, checks the command, the intervention kinds, a
 and details). The reasoning (why each limit keeps the vehicle safe) is in that module's
 docstring; the comments here only say where the layout or the code differs.
 
-One call, four arrays, passed as the parts of one (:func:`make_buffer`). (numba's dispatcher costs per argument: an empty kernel took
-0.20 us with one array argument, 0.37 with four, 0.64 with eight, warm, on this 2-core VM;
-SafetyFilter calls the compiled overload's own wrapper, ``entry_point``, which skips the
-type dispatch: 0.09 / 0.18 us, and much less than the dispatcher with cold caches.)
+One call, four arrays, passed as the parts of one (:func:`make_buffer`), and that one by
+its address (numba's dispatcher costs per argument: an empty kernel took 0.20 us with one
+array argument, 0.37 with four, 0.64 with eight, warm, on this 2-core VM; SafetyFilter
+calls the compiled overload's own wrapper, ``entry_point``, which skips the type dispatch:
+0.09 / 0.18 us, and much less than the dispatcher with cold caches. An integer argument
+costs that wrapper less again than an array, whose unboxing allocates a MemInfo per call,
+and the views of an array made by ``carray`` count no references: see filter_kernel.)
+The 2-D blocks (teammates, half-spaces, ...) are flat 1-D views indexed ``row * width +
+column``: numba's reshape is a call per view per kernel call.
 
 - ``fp`` (float64) and ``ip`` (int64), packed once in SafetyFilter.__init__ by
   :func:`pack_params`: the config's numbers (``P_*``), the fence segments, the exclusion
@@ -38,7 +43,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, njit, types
+from numba.extending import intrinsic
 
 # ---------------------------------------------------------------- fp: the config's numbers
 (P_WMAX, P_VMAX, P_VZMAX, P_POT_ON, P_GAIN, P_CLAMP, P_PUSH, P_TMAX_AGE, P_NTHR, P_NINF,
@@ -238,14 +244,30 @@ def _alt_bound(D, bz2, T, vzmax):
 
 @njit(cache=True, inline="always")
 def _con(C, i, nx, ny, nz, b, code, a, lb):
-    C[i, 0] = nx
-    C[i, 1] = ny
-    C[i, 2] = nz
-    C[i, 3] = b
-    C[i, 4] = code
-    C[i, 5] = a
-    C[i, 6] = lb
+    C[i * CON_W + 0] = nx
+    C[i * CON_W + 1] = ny
+    C[i * CON_W + 2] = nz
+    C[i * CON_W + 3] = b
+    C[i * CON_W + 4] = code
+    C[i * CON_W + 5] = a
+    C[i * CON_W + 6] = lb
     return i + 1
+
+
+@njit(cache=True, inline="always")
+def _resid(C, i, ux, uy, uz):
+    """Row i of the half-spaces C (CON_W numbers a row): its bound minus n.u (> 0: u
+    violates it)."""
+    o = i * CON_W
+    return C[o + 3] - (C[o] * ux + C[o + 1] * uy + C[o + 2] * uz)
+
+
+@njit(cache=True, inline="always")
+def _ndot(C, i, j):
+    """The dot product of the normals of rows i and j of C."""
+    a = i * CON_W
+    b = j * CON_W
+    return C[a] * C[b] + C[a + 1] * C[b + 1] + C[a + 2] * C[b + 2]
 
 
 @njit(cache=True, inline="always")
@@ -386,56 +408,56 @@ def _escape_plane(env, core, has_core, F, nF, hs, pts, feas, px, py, pz, vx, vy,
     nh = 0
     hi_z = vzmax
     for i in range(nF):
-        kind = F[i, 4]
+        kind = F[i * CON_W + 4]
         if kind == K_FENCE_SEG or kind == K_FENCE_CIRC:
-            hs[nh, 0] = F[i, 0]
-            hs[nh, 1] = F[i, 1]
-            hs[nh, 2] = F[i, 3]
+            hs[nh * 3 + 0] = F[i * CON_W + 0]
+            hs[nh * 3 + 1] = F[i * CON_W + 1]
+            hs[nh * 3 + 2] = F[i * CON_W + 3]
             nh += 1
-        elif kind == K_ALT and F[i, 2] < 0.0 and -F[i, 3] < hi_z:
-            hi_z = -F[i, 3]
+        elif kind == K_ALT and F[i * CON_W + 2] < 0.0 and -F[i * CON_W + 3] < hi_z:
+            hi_z = -F[i * CON_W + 3]
     V = vmax
     V2 = V * V * (1.0 + 1e-9)
     npt = 0
     for i in range(nh):
-        ax = hs[i, 0]
-        ay = hs[i, 1]
-        ab = hs[i, 2]
+        ax = hs[i * 3 + 0]
+        ay = hs[i * 3 + 1]
+        ab = hs[i * 3 + 2]
         if -V < ab < V:
             r = math.sqrt(V * V - ab * ab)
-            pts[npt, 0] = ab * ax - r * ay
-            pts[npt, 1] = ab * ay + r * ax
-            pts[npt + 1, 0] = ab * ax + r * ay
-            pts[npt + 1, 1] = ab * ay - r * ax
+            pts[npt * 2 + 0] = ab * ax - r * ay
+            pts[npt * 2 + 1] = ab * ay + r * ax
+            pts[(npt + 1) * 2 + 0] = ab * ax + r * ay
+            pts[(npt + 1) * 2 + 1] = ab * ay - r * ax
             npt += 2
         for j in range(i + 1, nh):
-            cx = hs[j, 0]
-            cy = hs[j, 1]
-            cb = hs[j, 2]
+            cx = hs[j * 3 + 0]
+            cy = hs[j * 3 + 1]
+            cb = hs[j * 3 + 2]
             det = ax * cy - ay * cx
             if det > 1e-12 or det < -1e-12:
                 x = (ab * cy - cb * ay) / det
                 y = (ax * cb - ab * cx) / det
                 if x * x + y * y <= V2:
-                    pts[npt, 0] = x
-                    pts[npt, 1] = y
+                    pts[npt * 2 + 0] = x
+                    pts[npt * 2 + 1] = y
                     npt += 1
     nfeas = 0
     for p in range(npt):
-        x = pts[p, 0]
-        y = pts[p, 1]
+        x = pts[p * 2 + 0]
+        y = pts[p * 2 + 1]
         good = True
         for i in range(nh):
-            if hs[i, 0] * x + hs[i, 1] * y < hs[i, 2] - 1e-9:
+            if hs[i * 3 + 0] * x + hs[i * 3 + 1] * y < hs[i * 3 + 2] - 1e-9:
                 good = False
                 break
         if good:
-            feas[nfeas, 0] = x
-            feas[nfeas, 1] = y
+            feas[nfeas * 2 + 0] = x
+            feas[nfeas * 2 + 1] = y
             nfeas += 1
     if nfeas == 0:
         for i in range(nh):
-            if hs[i, 2] > -V:
+            if hs[i * 3 + 2] > -V:
                 return False, False, env, False, core
 
     if has_core:
@@ -492,7 +514,7 @@ def _escape_plane(env, core, has_core, F, nF, hs, pts, feas, px, py, pz, vx, vy,
             uy = ny * k
             good = True
             for i in range(nh):
-                if hs[i, 0] * ux + hs[i, 1] * uy < hs[i, 2] - 1e-9:
+                if hs[i * 3 + 0] * ux + hs[i * 3 + 1] * uy < hs[i * 3 + 2] - 1e-9:
                     good = False
                     break
             if good:
@@ -500,7 +522,7 @@ def _escape_plane(env, core, has_core, F, nF, hs, pts, feas, px, py, pz, vx, vy,
         if r == -math.inf:
             if nfeas > 0:
                 for p in range(nfeas):
-                    t = nx * feas[p, 0] + ny * feas[p, 1]
+                    t = nx * feas[p * 2 + 0] + ny * feas[p * 2 + 1]
                     if t > r:
                         r = t
             else:
@@ -567,7 +589,7 @@ def _feasible(C, nc, ux, uy, uz, vmax, vzmax):
     if ux * ux + uy * uy > (vmax + 1e-9) ** 2 or abs(uz) > vzmax + 1e-9:
         return False
     for i in range(nc):
-        if C[i, 3] - (C[i, 0] * ux + C[i, 1] * uy + C[i, 2] * uz) > 1e-9:
+        if _resid(C, i, ux, uy, uz) > 1e-9:
             return False
     return True
 
@@ -580,13 +602,13 @@ def _kkt(u0x, u0y, u0z, C, nc, S, k, vmax, vzmax, amounts):
     l0 = l1 = l2 = 0.0
     if k == 1:
         a = S[0]
-        l0 = C[a, 3] - (C[a, 0] * ux + C[a, 1] * uy + C[a, 2] * uz)
+        l0 = _resid(C, a, ux, uy, uz)
     elif k == 2:
         a = S[0]
         c = S[1]
-        r0 = C[a, 3] - (C[a, 0] * ux + C[a, 1] * uy + C[a, 2] * uz)
-        r1 = C[c, 3] - (C[c, 0] * ux + C[c, 1] * uy + C[c, 2] * uz)
-        g12 = C[a, 0] * C[c, 0] + C[a, 1] * C[c, 1] + C[a, 2] * C[c, 2]
+        r0 = _resid(C, a, ux, uy, uz)
+        r1 = _resid(C, c, ux, uy, uz)
+        g12 = _ndot(C, a, c)
         det = 1.0 - g12 * g12
         if det < 1e-12:
             return False, ux, uy, uz
@@ -596,12 +618,12 @@ def _kkt(u0x, u0y, u0z, C, nc, S, k, vmax, vzmax, amounts):
         a = S[0]
         c = S[1]
         e = S[2]
-        r0 = C[a, 3] - (C[a, 0] * ux + C[a, 1] * uy + C[a, 2] * uz)
-        r1 = C[c, 3] - (C[c, 0] * ux + C[c, 1] * uy + C[c, 2] * uz)
-        r2 = C[e, 3] - (C[e, 0] * ux + C[e, 1] * uy + C[e, 2] * uz)
-        b_ = C[a, 0] * C[c, 0] + C[a, 1] * C[c, 1] + C[a, 2] * C[c, 2]
-        c_ = C[a, 0] * C[e, 0] + C[a, 1] * C[e, 1] + C[a, 2] * C[e, 2]
-        f_ = C[c, 0] * C[e, 0] + C[c, 1] * C[e, 1] + C[c, 2] * C[e, 2]
+        r0 = _resid(C, a, ux, uy, uz)
+        r1 = _resid(C, c, ux, uy, uz)
+        r2 = _resid(C, e, ux, uy, uz)
+        b_ = _ndot(C, a, c)
+        c_ = _ndot(C, a, e)
+        f_ = _ndot(C, c, e)
         c1 = 1.0 - f_ * f_
         c2 = b_ - f_ * c_
         c3 = b_ * f_ - c_
@@ -618,9 +640,9 @@ def _kkt(u0x, u0y, u0z, C, nc, S, k, vmax, vzmax, amounts):
         if lq < -1e-12:
             return False, ux, uy, uz
         i = S[q]
-        ux += lq * C[i, 0]
-        uy += lq * C[i, 1]
-        uz += lq * C[i, 2]
+        ux += lq * C[i * CON_W + 0]
+        uy += lq * C[i * CON_W + 1]
+        uz += lq * C[i * CON_W + 2]
     if not _feasible(C, nc, ux, uy, uz, vmax, vzmax):
         return False, ux, uy, uz
     for i in range(nc):
@@ -640,10 +662,10 @@ def _exact_projection(u0x, u0y, u0z, C, nc, amounts, vmax, vzmax):
     G = np.empty((4, 4))
     for p in range(m):
         i = acted[p]
-        R[p] = C[i, 3] - (C[i, 0] * u0x + C[i, 1] * u0y + C[i, 2] * u0z)
+        R[p] = _resid(C, i, u0x, u0y, u0z)
         for q in range(m):
             j = acted[q]
-            G[p, q] = C[i, 0] * C[j, 0] + C[i, 1] * C[j, 1] + C[i, 2] * C[j, 2]
+            G[p, q] = _ndot(C, i, j)
     S = np.empty(3, dtype=np.int64)
     for k in range(1, 4):
         # combinations(range(m), k) in lexicographic order
@@ -692,9 +714,9 @@ def _exact_projection(u0x, u0y, u0z, C, nc, amounts, vmax, vzmax):
                 for q in range(k):
                     lq = l0 if q == 0 else (l1 if q == 1 else l2)
                     i = acted[S[q]]
-                    ux += lq * C[i, 0]
-                    uy += lq * C[i, 1]
-                    uz += lq * C[i, 2]
+                    ux += lq * C[i * CON_W + 0]
+                    uy += lq * C[i * CON_W + 1]
+                    uz += lq * C[i * CON_W + 2]
                 if _feasible(C, nc, ux, uy, uz, vmax, vzmax):
                     for i in range(nc):
                         amounts[i] = 0.0
@@ -734,16 +756,33 @@ def buffer_views(buf: np.ndarray):
     return buf[a:b], buf[b:c].view(np.int64), buf[c:d], buf[d:d + n_out]
 
 
+@intrinsic
+def _f64_at(typingctx, addr):
+    """An integer address as a float64 pointer (for ``carray``)."""
+    if not isinstance(addr, types.Integer):
+        return None
+    sig = types.CPointer(types.float64)(addr)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+
+    return sig, codegen
+
+
 @njit(cache=True)
-def filter_kernel(buf):
-    """SafetyFilter.filter's arithmetic on the arrays of one :func:`make_buffer` array (one
-    argument: numba's wrapper unboxes each array argument, with a MemInfo allocated per
-    argument per call)."""
-    h = buf[:BUF_HDR].view(np.int64)
+def filter_kernel(addr):
+    """SafetyFilter.filter's arithmetic on the arrays of one :func:`make_buffer` array,
+    given by its data address (``buf.ctypes.data``; the caller keeps the array alive and
+    passes no other address). Why an address, not the array: numba's wrapper unboxes an
+    array argument with a MemInfo allocated per call, and every view of it then counts
+    references with atomic operations; an array made here by ``carray`` has none (measured
+    in the bench loop: the in-loop call got faster)."""
+    h = carray(_f64_at(addr), BUF_HDR).view(np.int64)
     a = BUF_HDR
     b = a + h[0]
     c = b + h[1]
     d = c + h[2]
+    buf = carray(_f64_at(addr), d + h[3])
     return _filter(buf[a:b], buf[b:c].view(np.int64), buf[c:d], buf[d:d + h[3]])
 
 
@@ -780,7 +819,7 @@ def _filter(fp, ip, inp, out):
     wr = inp[IN_WR]
     has_person = inp[IN_HAS_PERSON] != 0.0
     nt = int(inp[IN_NT])
-    tm = inp[IN_TM:IN_TM + TM_W * nt].reshape((nt, TM_W))
+    tm = inp[IN_TM:IN_TM + TM_W * nt]
     pp0 = inp[IN_PP0]
     pp1 = inp[IN_PP1]
     pp2 = inp[IN_PP2]
@@ -790,8 +829,9 @@ def _filter(fp, ip, inp, out):
     ok = math.isfinite(now + px + py + pz + vx + vy + vz + yaw + hx + hy + hz + wr)
     for j in range(nt):
         if ok:
-            ok = math.isfinite(tm[j, 0] + tm[j, 1] + tm[j, 2] + tm[j, 3] + tm[j, 4] + tm[j, 5]
-                               + tm[j, 6])
+            o = j * TM_W
+            ok = math.isfinite(tm[o] + tm[o + 1] + tm[o + 2] + tm[o + 3] + tm[o + 4] + tm[o + 5]
+                               + tm[o + 6])
     if ok and has_person:
         ok = math.isfinite(pp0 + pp1 + pp2 + inp[IN_PV0] + inp[IN_PV1] + inp[IN_PV2]
                            + inp[IN_PT])
@@ -804,21 +844,21 @@ def _filter(fp, ip, inp, out):
     nc_max = fmax + nt + 2  # n_cons_max
     npts = 2 * fmax + fmax * (fmax - 1) // 2
     o = OUT_REC + REC_W * (7 + nc_max)
-    F = out[o:o + CON_W * fmax].reshape((fmax, CON_W))
+    F = out[o:o + CON_W * fmax]
     o += CON_W * fmax
-    Sb = out[o:o + CON_W * nt].reshape((nt, CON_W))
+    Sb = out[o:o + CON_W * nt]
     o += CON_W * nt
-    C = out[o:o + CON_W * nc_max].reshape((nc_max, CON_W))
+    C = out[o:o + CON_W * nc_max]
     o += CON_W * nc_max
     amounts = out[o:o + nc_max]
     o += nc_max
     sel = out[o:o + nc_max]  # the active-set guess (indices as floats)
     o += nc_max
-    hs = out[o:o + 3 * fmax].reshape((fmax, 3))
+    hs = out[o:o + 3 * fmax]
     o += 3 * fmax
-    pts = out[o:o + 2 * npts].reshape((npts, 2))
+    pts = out[o:o + 2 * npts]
     o += 2 * npts
-    feas = out[o:o + 2 * npts].reshape((npts, 2))
+    feas = out[o:o + 2 * npts]
 
     n = 0
     cy = math.cos(yaw)
@@ -849,11 +889,11 @@ def _filter(fp, ip, inp, out):
         pushk = fp[P_PUSH]
         fx = fy = fz = 0.0
         for j in range(nt):
-            ta = tm[j, 6]
+            ta = tm[j * TM_W + 6]
             a_ = ta if 0.0 < ta < tmax_age else (0.0 if ta <= 0.0 else tmax_age)
-            dx = px - tm[j, 0] - tm[j, 3] * a_
-            dy = py - tm[j, 1] - tm[j, 4] * a_
-            dz = pz - tm[j, 2] - tm[j, 5] * a_
+            dx = px - tm[j * TM_W + 0] - tm[j * TM_W + 3] * a_
+            dy = py - tm[j * TM_W + 1] - tm[j * TM_W + 4] * a_
+            dz = pz - tm[j * TM_W + 2] - tm[j * TM_W + 5] * a_
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             if d < nthr and d > 1e-9:
                 f = _potential(d, nthr, fp[P_NINF], fp[P_GAIN], fp[P_CLAMP]) * (pushk / d)
@@ -961,23 +1001,23 @@ def _filter(fp, ip, inp, out):
         age_rate = fp[P_AGE_RATE]
         far = fp[P_REACH] + fp[P_VBOUND]
         for j in range(nt):
-            ta = tm[j, 6]
+            ta = tm[j * TM_W + 6]
             age = ta if ta > 0.0 else 0.0
             if age > tmax_age:
                 age = tmax_age
             infl = age_rate * age
-            tv0 = tm[j, 3]
-            tv1 = tm[j, 4]
-            tv2 = tm[j, 5]
-            rx = px - tm[j, 0] - tv0 * age
-            ry = py - tm[j, 1] - tv1 * age
-            rz = pz - tm[j, 2] - tv2 * age
+            tv0 = tm[j * TM_W + 3]
+            tv1 = tm[j * TM_W + 4]
+            tv2 = tm[j * TM_W + 5]
+            rx = px - tm[j * TM_W + 0] - tv0 * age
+            ry = py - tm[j * TM_W + 1] - tv1 * age
+            rz = pz - tm[j * TM_W + 2] - tv2 * age
             rho = math.sqrt(rx * rx + ry * ry + rz * rz)
             if rho - dmin - infl > far:
                 continue
             if rho > 1e-9:
                 nx, ny, nz = rx / rho, ry / rho, rz / rho
-            elif tm[j, 7] != 0.0:
+            elif tm[j * TM_W + 7] != 0.0:
                 nx, ny, nz = 1.0, 0.0, 0.0
             else:
                 nx, ny, nz = -1.0, 0.0, 0.0
@@ -1029,7 +1069,8 @@ def _filter(fp, ip, inp, out):
                 reach_xy = vmax * axy
                 hi_z = vzmax
                 for i in range(nF):
-                    nx, ny, nz, b = F[i, 0], F[i, 1], F[i, 2], F[i, 3]
+                    o = i * CON_W
+                    nx, ny, nz, b = F[o], F[o + 1], F[o + 2], F[o + 3]
                     if nz == 0.0:
                         d = ex * nx + ey * ny
                         if vmax * d < b * axy and -vmax < b < vmax:
@@ -1051,13 +1092,13 @@ def _filter(fp, ip, inp, out):
     nc = 0
     for i in range(nS):
         for c in range(CON_W):
-            C[nc, c] = Sb[i, c]
+            C[nc * CON_W + c] = Sb[i * CON_W + c]
         nc += 1
     if has_env:
         nc = _con(C, nc, env[0], env[1], env[2], env[3], K_PERSON, -1.0, page)
     for i in range(nF):
         for c in range(CON_W):
-            C[nc, c] = F[i, c]
+            C[nc * CON_W + c] = F[i * CON_W + c]
         nc += 1
     if person_block and has_core:
         nc = _con(C, nc, core[0], core[1], core[2], core[3], K_PERSON, -2.0, page)
@@ -1084,7 +1125,7 @@ def _filter(fp, ip, inp, out):
     if nc > 0:
         cut = False
         for i in range(nc):
-            if C[i, 3] - (C[i, 0] * ux + C[i, 1] * uy + C[i, 2] * uz) > 1e-12:
+            if _resid(C, i, ux, uy, uz) > 1e-12:
                 cut = True
                 break
         if cut:
@@ -1173,15 +1214,14 @@ def _project(C, nc, amounts, sel, ux, uy, uz, vmax, vzmax, passes, out, n):
     for i in range(nc):
         amounts[i] = 0.0
     u0x, u0y, u0z = ux, uy, uz
-    S = np.empty(3, dtype=np.int64)  # (rare path: three passes without convergence)
     moved = False
     for it in range(passes + 4):
         moved = False
         for i in range(nc):
-            nx = C[i, 0]
-            ny = C[i, 1]
-            nz = C[i, 2]
-            viol = C[i, 3] - (nx * ux + ny * uy + nz * uz)
+            nx = C[i * CON_W + 0]
+            ny = C[i * CON_W + 1]
+            nz = C[i * CON_W + 2]
+            viol = C[i * CON_W + 3] - (nx * ux + ny * uy + nz * uz)
             if viol > 1e-12:
                 ux += viol * nx
                 uy += viol * ny
@@ -1191,10 +1231,12 @@ def _project(C, nc, amounts, sel, ux, uy, uz, vmax, vzmax, passes, out, n):
         if not moved:
             break
         if it == 1:
+            # (allocated here, on the rare path only: a call that cuts costs no allocation)
+            S = np.empty(3, dtype=np.int64)
             m = 0
             for i in range(nc):
                 if amounts[i] > 0.0 and \
-                        C[i, 3] - (C[i, 0] * ux + C[i, 1] * uy + C[i, 2] * uz) > -1e-6:
+                        _resid(C, i, ux, uy, uz) > -1e-6:
                     sel[m] = i
                     m += 1
             if m > 3:
@@ -1223,7 +1265,7 @@ def _project(C, nc, amounts, sel, ux, uy, uz, vmax, vzmax, passes, out, n):
     worst = 0.0
     if moved:
         for i in range(nc):
-            viol = C[i, 3] - (C[i, 0] * ux + C[i, 1] * uy + C[i, 2] * uz)
+            viol = _resid(C, i, ux, uy, uz)
             if viol > worst:
                 worst = viol
     if worst > 1e-6:
@@ -1234,7 +1276,7 @@ def _project(C, nc, amounts, sel, ux, uy, uz, vmax, vzmax, passes, out, n):
     for i in range(nc):
         a = amounts[i]
         if a > 0.0:
-            n = _rec(out, n, C[i, 4], a, C[i, 5], C[i, 6])
+            n = _rec(out, n, C[i * CON_W + 4], a, C[i * CON_W + 5], C[i * CON_W + 6])
     if worst > 1e-6:
         n = _rec(out, n, K_INFEASIBLE, worst, 0.0, 0.0)
     return ux, uy, uz, n
