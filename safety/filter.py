@@ -52,10 +52,10 @@ aircap.core.frames.heading_to_world / world_to_heading; a test checks they agree
 (aircap.safety.kernel) on arrays packed once at construction; the wrapper packs the
 inputs (a malformed one goes to the Python filter, so the holds and ``invalid_count``
 are the same), the kernel checks them as the Python filter does and returns each
-intervention as a record id, which shared tables turn into the Intervention (without a
-Python-level step per record: in the bench's loop, building and dropping these objects
-was the largest part of a call). The kernel is compiled, or loaded from numba's cache, by the
-constructor's warm-up call, which is also checked against the Python filter, so a
+intervention as a record id, which shared tables turn into the Intervention (in
+straight-line code generated per record count, ``_reader``: in the bench's loop, building
+and dropping these objects was the largest part of a call). The kernel is compiled, or
+loaded from numba's cache, by the constructor's warm-up call, which is also checked against the Python filter, so a
 control tick never compiles. Where numba is missing or that fails, the filter logs a
 warning and runs the Python path. tests/test_safety_kernel.py checks that the two
 backends agree (command, intervention kinds, amounts, details, holds). One compiled
@@ -70,7 +70,6 @@ import struct
 import threading
 import weakref
 from collections.abc import Sequence
-from functools import partial
 from itertools import combinations
 from typing import NamedTuple
 
@@ -101,9 +100,9 @@ class Intervention(NamedTuple):
 
     Immutable, equal and hashed by value, and equal only to another Intervention (as the
     frozen dataclass it was). A tuple underneath: the compiled filter builds a tick's
-    records with one C-level ``map`` over ``tuple.__new__``, without a Python-level step per
-    record (measured in the bench loop: the per-record object building was the largest
-    part of a call's tail). Being a tuple, it also unpacks as ``kind, amount, detail``."""
+    records with ``tuple.__new__``, without NamedTuple's Python-level ``__new__`` (measured
+    in the bench loop: the per-record object building was the largest part of a call's
+    tail). Being a tuple, it also unpacks as ``kind, amount, detail``."""
 
     kind: str
     amount: float
@@ -128,8 +127,6 @@ class Intervention(NamedTuple):
 
 _new = object.__new__
 _tuple_new = tuple.__new__
-#: Intervention from a (kind, amount, detail) tuple, with no Python frame (map() over it).
-_iv_from = partial(_tuple_new, Intervention)
 
 
 def _iv(kind: str, amount: float, detail: str) -> Intervention:
@@ -149,8 +146,6 @@ _TABLE_DETAILS: list = []
 _TABLE_IDS: dict[tuple[str, str], int] = {}
 _TABLE_FREE: list[int] = []  # blocks of collected filters
 _TABLE_LOCK = threading.Lock()  # (filters may be built in several threads)
-_KIND_OF = _TABLE_KINDS.__getitem__
-_DETAIL_OF = _TABLE_DETAILS.__getitem__
 
 
 def _table_id(kind: str, detail: str) -> int:
@@ -224,8 +219,31 @@ _PACK_OWN = struct.Struct("13d64xd").pack_into
 _PACK_TM = struct.Struct("8d").pack_into
 _IN_TM_BYTES = 8 * 22
 _TM_BYTES = 8 * 8
-_UNPACKS: dict = {}  # unpackers of the command and n intervention records
 _UNPACK4 = struct.Struct("4d").unpack_from
+#: n -> the reader of the kernel's command and n records (_reader)
+_READERS: dict = {}
+
+
+def _reader(n: int):
+    """The function that reads the kernel's command and n records (id, amount) from
+    ``out`` and returns (hx, hy, uz, wr, [n Interventions]): one struct unpack straight into
+    locals and the list written out, one ``tuple.__new__`` per record (generated once per
+    n, as collections.namedtuple writes its __new__). Why generated: measured in the bench
+    loop (cold caches), a loop or comprehension over slices of the unpacked tuple costs
+    more than these few straight-line bytecodes, and so did a C-level map/zip."""
+    with _TABLE_LOCK:
+        f = _READERS.get(n)
+        if f is None:
+            recs = ", ".join(f"i{k}, a{k}" for k in range(n))
+            items = ", ".join(f"_new(_Iv, (_kind[i{k}], a{k}, _detail[i{k}]))"
+                              for k in range(n))
+            src = (f"def read(out):\n    hx, hy, uz, wr, {recs} = _unpack(out)\n"
+                   f"    return hx, hy, uz, wr, [{items}]\n")
+            ns = {"_unpack": struct.Struct("4d" + "qd" * n).unpack_from, "_new": _tuple_new,
+                  "_Iv": Intervention, "_kind": _TABLE_KINDS, "_detail": _TABLE_DETAILS}
+            exec(src, ns)  # (src is made of n and fixed names only)
+            f = _READERS[n] = ns["read"]
+        return f
 _log = logging.getLogger(__name__)
 
 
@@ -684,9 +702,11 @@ class SafetyFilter:
 
     def _set_hot(self) -> None:
         # (the kernel takes the buffer's address: self._buf keeps it alive, and _grow
-        # makes a new tuple with the new buffer's)
-        self._hot = (self._kernel, self._buf.ctypes.data, self._inp, self._out, self._cap) \
-            if self._kernel is not None else None
+        # makes a new tuple with the new buffer's; the inputs are packed into, and the
+        # results unpacked from, memoryviews of its parts: struct reads a memoryview's
+        # buffer with less work than an ndarray's)
+        self._hot = (self._kernel, self._buf.ctypes.data, memoryview(self._inp),
+                     memoryview(self._out), self._cap) if self._kernel is not None else None
 
     def _warm_up(self) -> None:
         fence = self.fence
@@ -799,15 +819,9 @@ class SafetyFilter:
                 n = self._labels(n)
                 if n < 0:
                     return self._filter_python(now, own, cmd, teammates, person)
-            # the command and the n records (id, amount) in one unpack (the ids are small
-            # ints, no new objects), the Interventions built by C-level map/zip
-            un = _UNPACKS.get(n)
-            if un is None:
-                un = _UNPACKS[n] = struct.Struct("4d" + "qd" * n).unpack_from
-            v = un(out)
-            hx, hy, uz, wr = v[:4]
-            ivs = [_tuple_new(Intervention, (_TABLE_KINDS[i], a, _TABLE_DETAILS[i]))
-                   for i, a in zip(v[4::2], v[5::2])]
+            # the command and the n records (id, amount), the Interventions built from the
+            # shared tables (see _reader)
+            hx, hy, uz, wr, ivs = (_READERS.get(n) or _reader(n))(out)
         elif n == 0:
             hx, hy, uz, wr = _UNPACK4(out)
             ivs = []
