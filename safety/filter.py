@@ -55,11 +55,12 @@ are the same), the kernel checks them as the Python filter does and returns each
 intervention as a record id, which shared tables turn into the Intervention (in
 straight-line code generated per record count, ``_reader``: in the bench's loop, building
 and dropping these objects was the largest part of a call). The kernel is compiled, or
-loaded from numba's cache, by the constructor's warm-up call, which is also checked against the Python filter, so a
-control tick never compiles. Where numba is missing or that fails, the filter logs a
-warning and runs the Python path. tests/test_safety_kernel.py checks that the two
-backends agree (command, intervention kinds, amounts, details, holds). One compiled
-filter reuses its buffers from call to call, so don't call it from two threads at once.
+loaded from numba's cache, by the constructor's warm-up call, which is also checked
+against the Python filter, so a control tick never compiles. Where numba is missing or
+that fails, the filter logs a warning and runs the Python path.
+tests/test_safety_kernel.py checks that the two backends agree (command, intervention
+kinds, amounts, details, holds). One compiled filter reuses its buffers from call to call,
+so don't call it from two threads at once.
 """
 
 from __future__ import annotations
@@ -220,6 +221,17 @@ _PACK_TM = struct.Struct("8d").pack_into
 _IN_TM_BYTES = 8 * 22
 _TM_BYTES = 8 * 8
 _UNPACK4 = struct.Struct("4d").unpack_from
+# The kernel's label table rows read back (filter.SafetyFilter._labels): its header
+# (count, first new row, wrapped) and a row (code, a, the bits of b, so that -0.0, which
+# formats as "-0.00", is its own key).
+_LABEL_HDR = struct.Struct("3d").unpack_from
+_LABEL_ROW = struct.Struct("ddq").unpack_from
+_F64 = struct.Struct("d").unpack_from
+#: a label row's (code, a, bits of b) -> its (kind, detail), shared by all filters (a
+#: swarm's filters see the same teammate and person ages); cleared when it holds
+#: _LABEL_TEXT_MAX (in flight the ages rarely repeat)
+_LABEL_TEXT: dict = {}
+_LABEL_TEXT_MAX = 4096
 #: n -> the reader of the kernel's command and n records (_reader)
 _READERS: dict = {}
 
@@ -670,6 +682,7 @@ class SafetyFilter:
             self._ip[K.I_LAB_GID] = self._lab_gid
             weakref.finalize(self, _TABLE_FREE.append, self._lab_gid)
             self._lab = int(self._ip[K.I_LAB])
+            self._lab8 = 8 * self._lab  # (its byte offset in fp)
             self._lab_kinds = {float(K.K_SEP): SEPARATION, float(K.K_SEP_HARD): SEPARATION_HARD,
                                float(K.K_PERSON): PERSON}
             self._ret_flags = (K.RET_NEW_LABELS, K.RET_LABELS_OVERFLOW, K.LAB_M, K.LAB_HDR)
@@ -697,6 +710,7 @@ class SafetyFilter:
         self._buf = make_buffer(self._fp, self._ip, self._in_tm + self._tm_w * cap,
                                 out_size(self._fmax, cap))
         self._fp, self._ip, self._inp, self._out = buffer_views(self._buf)
+        self._fpmv = memoryview(self._fp)  # (read by _labels)
         self._cap = cap
         self._set_hot()
 
@@ -727,26 +741,43 @@ class SafetyFilter:
                                f"filter: {a} {ia} != {b} {ib}")
 
     def _labels(self, n: int) -> int:
-        """After a kernel call that returned flags with its record count ``n``: format the
-        labels the kernel's table got this call (RET_NEW_LABELS), as _filter_python formats
-        them, into the id tables; or, where the call had more labels than the table has
-        rows (RET_LABELS_OVERFLOW), clear the table and return -2 (the caller runs the
-        Python filter). Returns the record count."""
+        """After a kernel call that returned flags with its record count ``n``: put the
+        (kind, detail) of the labels the kernel's table got this call (RET_NEW_LABELS),
+        formatted as _filter_python formats them, into the id tables; or, where the call
+        had more labels than the table has rows (RET_LABELS_OVERFLOW), clear the table and
+        return -2 (the caller runs the Python filter). Returns the record count. (The
+        table read with struct from a memoryview and the texts shared in _LABEL_TEXT:
+        measured in the bench loop, the numpy slices and the formatting made these calls
+        ~15 us, most of a tick's p99.)"""
         new, overflow, m, hdr = self._ret_flags
-        fp, lab = self._fp, self._lab
         if n >= overflow:
-            fp[lab] = 0.0
+            self._fp[self._lab] = 0.0
             return -2
-        cnt, lo, wrapped = (int(x) for x in fp[lab:lab + hdr].tolist())
+        fmv, lab8 = self._fpmv, self._lab8
+        cnt, lo, wrapped = _LABEL_HDR(fmv, lab8)
+        cnt, lo = int(cnt), int(lo)
         rows = [*range(lo, m), *range(cnt)] if wrapped else range(lo, cnt)
-        lab_kinds, base = self._lab_kinds, self._lab_gid
+        base = self._lab_gid
+        o = lab8 + 8 * hdr
         for r in rows:
-            code, a, b = fp[lab + hdr + 3 * r:lab + hdr + 3 * r + 3].tolist()
-            kind = lab_kinds[code]
-            _TABLE_KINDS[base + r] = kind
-            _TABLE_DETAILS[base + r] = (f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
-                                 if kind is PERSON else f"teammate {int(a)} (age {b:.2f} s)")
+            key = _LABEL_ROW(fmv, o + 24 * r)
+            kd = _LABEL_TEXT.get(key)
+            if kd is None:
+                kd = self._label_text(key, _F64(fmv, o + 24 * r + 16)[0])
+            _TABLE_KINDS[base + r], _TABLE_DETAILS[base + r] = kd
         return n - new
+
+    def _label_text(self, key, b: float) -> tuple[str, str]:
+        """The (kind, detail) of a label row (code, a, the bits of b) whose b is ``b``, as
+        _filter_python formats it; kept in _LABEL_TEXT."""
+        code, a, _bits = key
+        kind = self._lab_kinds[code]
+        kd = (kind, f"person {'envelope' if a == -1.0 else 'core'} (age {b:.2f} s)"
+              if kind is PERSON else f"teammate {int(a)} (age {b:.2f} s)")
+        if len(_LABEL_TEXT) >= _LABEL_TEXT_MAX:
+            _LABEL_TEXT.clear()
+        _LABEL_TEXT[key] = kd
+        return kd
 
     def filter(self, now: float, own: DroneState, cmd: VelocityCommand,
                teammates: Sequence[tuple[DroneState, float]],

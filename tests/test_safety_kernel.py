@@ -401,3 +401,53 @@ def test_filters_share_the_fixed_details_and_keep_their_own_labels():
     a, b = fc.filter(0.0, own, cmd, mates, None), fp.filter(0.0, own, cmd, mates, None)
     assert_same(a, b)
     assert "teammate 0 (age 0.35 s)" in [iv.detail for iv in a[1]]
+
+
+def test_the_generated_readers_build_the_records_the_kernel_wrote():
+    """filter._reader(n): the command and n (id, amount) records from the kernel's output
+    layout, as Interventions from the shared tables, for every n from 0 up (one reader
+    per n, made once)."""
+    from aircap.safety import kernel as K
+
+    rng = np.random.default_rng(3)
+    n_ids = len(filter_mod._TABLE_KINDS)
+    for n in range(0, 12):
+        out = np.zeros(K.OUT_REC + 2 * n)
+        out[:4] = rng.normal(size=4)
+        ids = rng.integers(0, n_ids, n)
+        amounts = rng.uniform(0.0, 5.0, n)
+        out[K.OUT_REC:].view(np.int64)[0::2] = ids
+        out[K.OUT_REC + 1::2] = amounts
+        hx, hy, uz, wr, ivs = filter_mod._reader(n)(memoryview(out))
+        assert (hx, hy, uz, wr) == tuple(out[:4])
+        assert ivs == [filter_mod.Intervention(filter_mod._TABLE_KINDS[i], float(a),
+                                               filter_mod._TABLE_DETAILS[i])
+                       for i, a in zip(ids, amounts)]
+        assert all(iv.__class__ is filter_mod.Intervention for iv in ivs)
+        assert filter_mod._reader(n) is filter_mod._reader(n)
+
+
+def test_the_shared_label_texts_stay_bounded_and_exact(monkeypatch):
+    """The (kind, detail) texts of the labels (filter._LABEL_TEXT, shared by the filters)
+    are dropped when the cache is full; the details stay the Python filter's, -0.0 and
+    0.0 ages apart."""
+    monkeypatch.setattr(filter_mod, "_LABEL_TEXT", {})
+    monkeypatch.setattr(filter_mod, "_LABEL_TEXT_MAX", 8)
+    fc, fp = pair(NOPF, None)
+    fc2, _ = pair(NOPF, None)
+    own = DroneState(0.0, 0, (0.0, 0.0, 5.0), (1.0, 0.0, 0.0))
+    cmd = VelocityCommand(0.0, (4.0, 0.0, 0.0), 0.0)
+    details = set()
+    for k in range(40):
+        age = 0.01 * (k % 20)  # ages that recur: the second filter finds most texts made
+        now = -0.0 if k == 0 else 0.0  # the person age -0.0 at k 0, 0.0 at k 20
+        mates = [(DroneState(0.0, 1, (1.6, 0.1, 5.0), (-1.0, 0.0, 0.0)), age)]
+        person = PersonEstimate(0.0 - age, (2.5, -1.0, 4.0), (0.0, 0.0, 0.0), 0.0, 0.1)
+        args = (now, own, cmd, mates, person)
+        ref = fp.filter(*args)
+        assert_same(fc.filter(*args), ref, f"call {k}")
+        assert_same(fc2.filter(*args), ref, f"call {k} (second filter)")
+        assert len(filter_mod._LABEL_TEXT) <= 8
+        details |= {iv.detail for iv in ref[1]}
+    assert {"person envelope (age -0.00 s)", "person envelope (age 0.00 s)",
+            "teammate 0 (age 0.19 s)"} <= details
