@@ -542,6 +542,17 @@ class SafetyFilter:
     ``invalid_input`` intervention (counted in ``invalid_count``).
     """
 
+    # (slots: more than 30 instance attributes give each filter a dict of its own, which
+    # every attribute and method lookup then searches; measured in the bench loop, where
+    # each filter's objects are cold at its call, the slots made the call faster)
+    __slots__ = ("cfg", "fence", "invalid_count", "backend", "_T", "_age_rate", "_alt_hi",
+                 "_alt_lo", "_bmix2", "_box_fence", "_buf", "_bxy2", "_bz2", "_cap",
+                 "_d_vxy", "_d_vz", "_d_yaw", "_excl_circles", "_fmax", "_fp", "_fpmv",
+                 "_grid", "_gridk", "_hot", "_in_tm", "_inp", "_inside", "_ip", "_k",
+                 "_kernel", "_lab", "_lab8", "_lab_gid", "_lab_kinds", "_lag", "_out",
+                 "_reach", "_reach_fence", "_ret_flags", "_segs", "_tm_w", "_vbound",
+                 "_vxybound", "_vzbound", "__weakref__")
+
     def __init__(self, cfg: SafetyConfig, fence: Geofence | None, backend: str = "compiled"):
         if not isinstance(cfg, SafetyConfig):
             raise ValueError("SafetyFilter needs a SafetyConfig")
