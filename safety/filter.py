@@ -256,6 +256,8 @@ def _reader(n: int):
             exec(src, ns)  # (src is made of n and fixed names only)
             f = _READERS[n] = ns["read"]
         return f
+
+
 _log = logging.getLogger(__name__)
 
 
@@ -758,8 +760,8 @@ class SafetyFilter:
         had more labels than the table has rows (RET_LABELS_OVERFLOW), clear the table and
         return -2 (the caller runs the Python filter). Returns the record count. (The
         table read with struct from a memoryview and the texts shared in _LABEL_TEXT:
-        measured in the bench loop, the numpy slices and the formatting made these calls
-        ~15 us, most of a tick's p99.)"""
+        measured in the bench loop, interleaved, a call with new labels took 14 us median
+        with numpy slices and a format per row, 9 us so.)"""
         new, overflow, m, hdr = self._ret_flags
         if n >= overflow:
             self._fp[self._lab] = 0.0
