@@ -526,8 +526,8 @@ def _entry_point(dispatcher):
     """The compiled function's own CPython wrapper (numba's CompileResult.entry_point),
     called without the dispatcher's per-call type dispatch. Measured (bench loop, cold
     caches): the dispatcher's typeof / overload lookup is most of a call's overhead, and
-    the filter's argument always has the one signature compiled (one C-contiguous float64
-    vector, kernel.make_buffer). Falls back to the dispatcher itself where numba does
+    the filter's argument always has the one signature compiled (an int64: the address of
+    its kernel.make_buffer array). Falls back to the dispatcher itself where numba does
     not expose it."""
     try:
         (sig,) = dispatcher.signatures
