@@ -20,7 +20,13 @@ partly in the image over the timed steps; quote it with the figure.
     aircap bench env [--json] [--seconds 1.0] [--scenes 1,64,1024,4096] [--drones 1,2]
                      [--reward full|geometry] [--actions random|orbit]
 
-``--json`` prints ``{"results": [{"scenes": N, "drones": K, "agent_steps_per_s": X, ...}]}``;
+Before timing, a two-scene batch runs every kernel once, the reset path's too (numba
+loads a kernel from its cache at its first call in a process). The host's speed drifts
+(up to ~1.8x within minutes on the development VM): ``reference_ms`` times a fixed kernel
+before and after the cells, so that runs can be compared.
+
+``--json`` prints ``{"results": [{"scenes": N, "drones": K, "agent_steps_per_s": X, ...}],
+"reference_ms": [before, after], ...}``;
 ``agent_steps_per_cpu_s`` divides by this process's CPU time instead of wall time, the
 figure to compare on a shared machine (wall time counts the waits for a core).
 """
@@ -83,9 +89,10 @@ def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int 
     rng = np.random.default_rng(seed)
     pool = [rng.uniform(-1.0, 1.0, (env.num_agents, env.act_dim)) * cfg.action.high
             for _ in range(8)]
+    _warm_up(cfg, seed)
     obs = env.reset()
     act = pool[0] if policy is None else policy(obs)
-    env.step(act)  # warm-up (kernels compiled or loaded from cache)
+    env.step(act)  # warm-up of this batch
     steps = 0
     visible = 0.0
     dt = 0.0
@@ -118,11 +125,51 @@ def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int 
     }
 
 
+def _warm_up(cfg, seed: int) -> None:
+    """Every kernel of a step, the reset path's too, run once on a two-scene batch: numba
+    compiles a kernel, or loads it from its cache, at its first call in a process, ~10-50
+    ms each; without this, the first reset inside the timed window paid for those."""
+    import numpy as np
+
+    from aircap.task.env import BatchedMocapEnv
+
+    env = BatchedMocapEnv(cfg, 2, seed)
+    obs = env.reset()
+    a = np.zeros((env.num_agents, env.act_dim))
+    env.step(a)
+    env.steps[0] = env.episode_steps - 1  # scene 0 ends: the reset path, final vectors
+    env.step(a)
+    env.privileged()
+    del obs
+
+
+def reference_ms(reps: int = 5) -> float:
+    """This host's speed now: the best of ``reps`` timings of a fixed kernel (2^20
+    standard normals from the MoCap model's generator, ~2 ms on an idle core here). The
+    host's speed drifts (up to ~1.8x within minutes on the development VM): compare
+    agent-steps/s between runs only together with this figure."""
+    import numpy as np
+
+    from aircap.task import mocap
+
+    rng = np.random.Generator(np.random.SFC64(0))
+    mocap._std_normal(rng, (1024,))  # (compiled or loaded from the cache: untimed)
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        mocap._std_normal(rng, (1 << 20,))
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
+
+
 def run_bench(scenes=(1, 64, 1024, 4096), drones=(1, 2), seconds=1.0, seed=0,
               reward="full", actions="random") -> dict:
+    ref0 = reference_ms()
     results = [measure(n, k, seconds, seed, reward=reward, actions=actions)
                for k in drones for n in scenes]
-    return {"results": results, "reward": reward, "actions": actions}
+    ref1 = reference_ms()
+    return {"results": results, "reward": reward, "actions": actions,
+            "reference_ms": [ref0, ref1]}
 
 
 def run(args) -> int:
@@ -146,4 +193,7 @@ def run(args) -> int:
     print(f"(one process, numba kernels on one core; {out['actions']} actions; in view: "
           f"drone-steps with the person at least partly in the image; wall "
           f"{out['wall_s']:.1f} s)")
+    r0, r1 = out["reference_ms"]
+    print(f"(this host's speed: a fixed kernel took {r0:.2f} ms before the cells, {r1:.2f} ms "
+          "after; ~2 ms on an idle core of the development VM: compare runs with it)")
     return 0
