@@ -134,13 +134,11 @@ def _warm_up(cfg, seed: int) -> None:
     from aircap.task.env import BatchedMocapEnv
 
     env = BatchedMocapEnv(cfg, 2, seed)
-    obs = env.reset()
+    env.reset()
     a = np.zeros((env.num_agents, env.act_dim))
     env.step(a)
     env.steps[0] = env.episode_steps - 1  # scene 0 ends: the reset path, final vectors
     env.step(a)
-    env.privileged()
-    del obs
 
 
 def reference_ms(reps: int = 5) -> float:
