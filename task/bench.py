@@ -22,11 +22,11 @@ partly in the image over the timed steps; quote it with the figure.
 
 Before timing, a two-scene batch runs every kernel once, the reset path's too (numba
 loads a kernel from its cache at its first call in a process). The host's speed drifts
-(up to ~1.8x within minutes on the development VM): ``reference_ms`` times a fixed kernel
-before and after the cells, so that runs can be compared.
+(up to ~1.7x within seconds on the development VM): each row's ``reference_ms`` times a
+fixed kernel just before the cell, so that runs can be compared.
 
-``--json`` prints ``{"results": [{"scenes": N, "drones": K, "agent_steps_per_s": X, ...}],
-"reference_ms": [before, after], ...}``;
+``--json`` prints ``{"results": [{"scenes": N, "drones": K, "agent_steps_per_s": X,
+"reference_ms": R, ...}], ...}``;
 ``agent_steps_per_cpu_s`` divides by this process's CPU time instead of wall time, the
 figure to compare on a shared machine (wall time counts the waits for a core).
 """
@@ -90,6 +90,7 @@ def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int 
     pool = [rng.uniform(-1.0, 1.0, (env.num_agents, env.act_dim)) * cfg.action.high
             for _ in range(8)]
     _warm_up(cfg, seed)
+    ref = reference_ms()  # the host's speed just before this cell
     obs = env.reset()
     act = pool[0] if policy is None else policy(obs)
     env.step(act)  # warm-up of this batch
@@ -120,6 +121,7 @@ def measure(n: int, k: int, seconds: float = 1.0, seed: int = 0, max_steps: int 
         "step_ms": 1e3 * dt / steps,
         "steps": steps,
         "partly_visible_share": visible / steps,
+        "reference_ms": ref,
         "actions": actions,
         "reward_terms": list(cfg.rewards.names),
     }
@@ -162,12 +164,9 @@ def reference_ms(reps: int = 5) -> float:
 
 def run_bench(scenes=(1, 64, 1024, 4096), drones=(1, 2), seconds=1.0, seed=0,
               reward="full", actions="random") -> dict:
-    ref0 = reference_ms()
     results = [measure(n, k, seconds, seed, reward=reward, actions=actions)
                for k in drones for n in scenes]
-    ref1 = reference_ms()
-    return {"results": results, "reward": reward, "actions": actions,
-            "reference_ms": [ref0, ref1]}
+    return {"results": results, "reward": reward, "actions": actions}
 
 
 def run(args) -> int:
@@ -183,15 +182,16 @@ def run(args) -> int:
         print(json.dumps(out))
         return 0
     print(f"{'scenes':>7} {'drones':>6} {'agent-steps/s':>14} {'per CPU-s':>12} "
-          f"{'step ms':>9} {'in view':>8}  reward")
+          f"{'step ms':>9} {'in view':>8} {'ref ms':>7}  reward")
     for r in out["results"]:
         print(f"{r['scenes']:>7} {r['drones']:>6} {r['agent_steps_per_s']:>14,.0f} "
               f"{r['agent_steps_per_cpu_s']:>12,.0f} {r['step_ms']:>9.3f} "
-              f"{r['partly_visible_share']:>8.0%}  {' + '.join(r['reward_terms'])}")
+              f"{r['partly_visible_share']:>8.0%} {r['reference_ms']:>7.2f}  "
+              f"{' + '.join(r['reward_terms'])}")
     print(f"(one process, numba kernels on one core; {out['actions']} actions; in view: "
           f"drone-steps with the person at least partly in the image; wall "
           f"{out['wall_s']:.1f} s)")
-    r0, r1 = out["reference_ms"]
-    print(f"(this host's speed: a fixed kernel took {r0:.2f} ms before the cells, {r1:.2f} ms "
-          "after; ~2 ms on an idle core of the development VM: compare runs with it)")
+    print("(ref ms: this host's speed just before the cell, the best of 5 timings of a fixed "
+          "kernel; ~2.2 ms on an idle core of the development VM, up to ~3.6 ms in its slow "
+          "phases: compare runs with it)")
     return 0

@@ -15,8 +15,7 @@ def test_bench_env_json(capsys):
     assert [(r["scenes"], r["drones"]) for r in rows] == [(1, 1), (8, 1), (1, 2), (8, 2)]
     for r in rows:
         assert r["agent_steps_per_s"] > 0 and r["steps"] >= 3
-    ref = out["reference_ms"]
-    assert len(ref) == 2 and all(0.0 < x < 1e4 for x in ref)
+        assert 0.0 < r["reference_ms"] < 1e4
     print(json.dumps(out))
 
 
