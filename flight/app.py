@@ -105,6 +105,8 @@ class FlightApp:
         self.drones: list[Drone] = []
         self.stop_event = asyncio.Event()
         self.feeds: list = []
+        self.feed_cores: dict = {}  # "follow_target" / "mocap" -> the feed's core (counters)
+        self._person_gates: dict = {}  # drone id -> PlausibilityGate (detector source)
         self.tasks: list[asyncio.Task] = []  # background: swarm pump, folder watch
         self.action_tasks: list[asyncio.Task] = []  # failsafe / end actions on vehicles
         self.tick_late: list[float] = []  # lateness of every tick (s, clock time), bounded
@@ -211,47 +213,95 @@ class FlightApp:
 
         return TelloLink(d, fl, self.clock, self.mocap)
 
+    def _unix_offset(self) -> float | None:
+        """Unix time minus the clock's (signing timestamps are Unix-based, as the MAVLink
+        spec asks); None under a simulated clock, whose time is the SITL's."""
+        if self.clock.is_sim:
+            return None
+        from datetime import UTC, datetime
+
+        return datetime.now(UTC).timestamp() - self.clock.now()
+
     async def _start_feeds(self):
         from aircap.flight.udpfeed import UdpFeed
 
         fl = self.cfg.flight
+        pc = self.cfg.plausibility_config()
+
+        def person_gate():
+            if not pc.enabled:
+                return None
+            from aircap.safety.plausibility import PlausibilityGate
+
+            return PlausibilityGate(pc.person_limits())
+
         need_mocap = fl.pose_source == "mocap" or fl.person_source == "mocap"
         if need_mocap and self.mocap is None:
             from aircap.flight.mocap import MocapCore
 
-            self.mocap = MocapCore(self.cfg.mocap.person_id)
+            mc = self.cfg.mocap
+            self.mocap = MocapCore(mc.person_id, signing_key=mc.signing_key,
+                                   allow=mc.allow_list(), gate=person_gate(),
+                                   unix_offset_s=self._unix_offset())
             if self.clock.is_sim and hasattr(self.clock, "update"):
                 self.mocap.time_sink = self.clock.update
-            feed = UdpFeed(parse_hostport(self.cfg.mocap.bind), self.mocap.receive, self.clock)
+            feed = UdpFeed(parse_hostport(mc.bind), self.mocap.receive, self.clock)
             await feed.start()
             self.feeds.append(feed)
+            self.feed_cores["mocap"] = self.mocap
         if self.person_source is None:
             if fl.person_source == "mocap":
                 self.person_source = self.mocap
             elif fl.person_source == "follow_target":
                 from aircap.flight.follow_target import FollowTargetCore
 
-                core = FollowTargetCore(fl.origin_lla, self.cfg.follow_target.sysid)
+                ft = self.cfg.follow_target
+                core = FollowTargetCore(fl.origin_lla, ft.sysid, signing_key=ft.signing_key,
+                                        allow=ft.allow_list(), gate=person_gate(),
+                                        unix_offset_s=self._unix_offset())
                 if self.clock.is_sim and hasattr(self.clock, "update"):
                     core.time_sink = self.clock.update
-                feed = UdpFeed(parse_hostport(self.cfg.follow_target.bind), core.receive,
-                               self.clock)
+                feed = UdpFeed(parse_hostport(ft.bind), core.receive, self.clock)
                 await feed.start()
                 self.feeds.append(feed)
                 self.person_source = core
+                self.feed_cores["follow_target"] = core
+        if fl.person_source == "detector" and pc.enabled:
+            # The camera tracker's estimate (one per drone) is gated here, per drone.
+            from aircap.safety.plausibility import PlausibilityGate
+
+            self._person_gates = {d.id: PlausibilityGate(pc.person_limits())
+                                  for d in self.cfg.drones}
+
+    def _check_feed_signing(self) -> None:
+        """Pre-flight: every feed that steers the team signed, or a warning (a refusal with
+        flight.require_signed_feeds)."""
+        unsigned = [k for k, signed in self.cfg.feed_signing().items() if not signed]
+        if not unsigned:
+            return
+        why = (f"unsigned feed(s): {', '.join(unsigned)}: any sender on the network can "
+               f"move the person or a teammate (set signing_key_hex in their tables)")
+        if self.cfg.flight.require_signed_feeds:
+            raise PreflightRefused("feeds", why + "; flight.require_signed_feeds is set")
+        self.say(f"warning: {why}")
 
     async def _start_swarm(self):
         sw = self.cfg.swarm
         if not sw.enabled and len(self.drones) < 2:
             return
+        from aircap.flight.mavwire import SourceAllowList
         from aircap.flight.swarm import SwarmChannel, SwarmCore
 
         host, port = parse_hostport(sw.bind)
         peers = [parse_hostport(p) for p in sw.peers]
         binds = [(host, port + i) for i in range(len(self.drones))]
+        pc = self.cfg.plausibility_config()
+        allow = SourceAllowList(sw.allow_sources)
         for i, dr in enumerate(self.drones):
-            ch = SwarmChannel(SwarmCore(dr.cfg.id, sw.signing_key), binds[i], list(peers),
-                              self.clock)
+            core = SwarmCore(dr.cfg.id, sw.signing_key, allow=allow,
+                             gate_limits=pc.teammate_limits() if pc.enabled else None,
+                             unix_offset_s=self._unix_offset())
+            ch = SwarmChannel(core, binds[i], list(peers), self.clock)
             await ch.start()
             dr.swarm = ch
         for dr in self.drones:  # siblings in this process: handed over directly
@@ -277,7 +327,13 @@ class FlightApp:
         ``person_source = "detector"``, the shared source otherwise."""
         src = self.person_source
         if src is not None and hasattr(src, "person_for"):
-            return src.person_for(dr.cfg.id)
+            est = src.person_for(dr.cfg.id)
+            gate = self._person_gates.get(dr.cfg.id)
+            if gate is None or est is None:
+                return est
+            if gate.trusted is None or est.t_s > gate.trusted.t_s:
+                gate.offer(est)  # implausible: the last trusted estimate ages instead
+            return gate.trusted
         return self._person()
 
     async def _start_detector(self):
@@ -571,6 +627,57 @@ class FlightApp:
             out = dr.core.complete(inp, obs, reasons, res)
             self._after_tick(dr, inp, out, k, late)
 
+    def _trust_counts(self, dr: Drone) -> dict:
+        """Cumulative drops of the feeds this drone listens to, and the gate's counts (the
+        flight log's columns ``feed_dropped``, ``person_gated``, ``teammates_gated`` and
+        ``person_suspect``)."""
+        dropped = gated = 0
+        suspect = False
+        for core in self.feed_cores.values():
+            dropped += core.bad_packets
+            gated += core.gated
+            suspect = suspect or core.suspect
+        g = self._person_gates.get(dr.cfg.id)
+        if g is not None:
+            gated += g.gated
+            suspect = suspect or g.suspect
+        mates = 0
+        sw = dr.swarm.core if dr.swarm is not None else None
+        if sw is not None:
+            dropped += sw.bad_packets
+            mates = sw.counters.gated
+        return {"feed_dropped": dropped, "person_gated": gated, "teammates_gated": mates,
+                "person_suspect": suspect}
+
+    def trust_report(self) -> list[str]:
+        """One line per feed: what was dropped, by kind, and what the gate refused."""
+        lines = []
+
+        def kinds(c) -> str:
+            return (f"unsigned {c.unsigned}, forged {c.forged}, replayed {c.replayed}, "
+                    f"wrong source {c.wrong_source}, unparsable {c.bad}")
+
+        for name, core in self.feed_cores.items():
+            c = core.counters
+            lines.append(f"feed {name} ({'signed' if core.signed else 'UNSIGNED'}): "
+                         f"{core.updates} accepted; dropped {kinds(c)}; gated {core.gated}")
+        for did, g in self._person_gates.items():
+            lines.append(f"[drone {did}] detector estimate: gated {g.gated}")
+        for dr in self.drones:
+            sig = dr.link.signing
+            if sig is not None:
+                lines.append(f"[drone {dr.cfg.id}] vehicle link (signed): " + ", ".join(
+                    f"{k} {v}" for k, v in sig.items() if v))
+            if dr.swarm is None:
+                continue
+            sc = dr.swarm.core
+            c = sc.codec.counters
+            lines.append(f"[drone {dr.cfg.id}] swarm ({'signed' if sc.codec.signed else 'UNSIGNED'})"
+                         f": {sc.counters.received} received; dropped {kinds(c)} "
+                         f"(+{sc.counters.wrong_source} wrong source, {sc.counters.dropped} "
+                         f"unusable); gated {sc.counters.gated}")
+        return lines
+
     def _after_tick(self, dr: Drone, inp: TickInputs, out, k: int, late: float) -> None:
         fl = self.cfg.flight
         link = dr.link
@@ -580,6 +687,7 @@ class FlightApp:
         row["tick"] = k
         row["tick_late_s"] = late
         row["phase"] = dr.phase
+        row.update(self._trust_counts(dr))
         if dr.log is not None:
             dr.log.append(row)
         dr.ticks += 1
@@ -611,8 +719,8 @@ class FlightApp:
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 loop.add_signal_handler(sig, self._on_signal)
-            except (NotImplementedError, RuntimeError, ValueError):
-                pass
+            except (NotImplementedError, RuntimeError, ValueError) as e:  # not the main thread
+                self.say(f"warning: {sig.name} not handled by the app ({e})")
         self._build_clock()
         try:
             return await self._run()
@@ -620,8 +728,8 @@ class FlightApp:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 try:
                     loop.remove_signal_handler(sig)
-                except (NotImplementedError, RuntimeError, ValueError):
-                    pass
+                except (NotImplementedError, RuntimeError, ValueError) as e:
+                    self.say(f"warning: {sig.name} handler not removed ({e})")
 
     def _on_signal(self):
         self.interrupted = True
@@ -633,6 +741,7 @@ class FlightApp:
             try:
                 self._load_fence()
                 self._load_policy()
+                self._check_feed_signing()
                 try:
                     await self._start_feeds()
                 except OSError as e:
@@ -769,19 +878,21 @@ class FlightApp:
         if srv is not None:
             try:
                 srv.close()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as e:  # noqa: BLE001 - closing must not mask the exit code
+                self.say(f"warning: policy control socket close failed ({e!r})")
         for dr in self.drones:
             if dr.swarm is not None:
                 dr.swarm.close()
             try:
                 await asyncio.wait_for(dr.link.close(), 5.0)
-            except Exception:  # noqa: BLE001 - closing must not mask the exit code
-                pass
+            except Exception as e:  # noqa: BLE001 - closing must not mask the exit code
+                self.say(f"[drone {dr.cfg.id}] warning: link close failed ({e!r})")
             if dr.log is not None:
                 dr.log.close()
         for f in self.feeds:
             f.close()
+        for line in self.trust_report():
+            self.say(line)
         counters = getattr(self.person_source, "counters", None)
         if callable(counters):  # the detector source: what the cameras gave, per drone
             try:
@@ -791,20 +902,20 @@ class FlightApp:
                                  "measurements_received", 0)
                     self.say(f"[drone {did}] detector: " + ", ".join(
                         f"{k} {v}" for k, v in c.items() if v) + f", swarm measurements in {rx}")
-            except Exception:  # noqa: BLE001 - a report must not mask the exit code
-                pass
+            except Exception as e:  # noqa: BLE001 - a report must not mask the exit code
+                self.say(f"warning: detector report failed ({e!r})")
         close_src = getattr(self.person_source, "close", None)
         if close_src is not None:
             try:
                 close_src()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as e:  # noqa: BLE001 - closing must not mask the exit code
+                self.say(f"warning: person source close failed ({e!r})")
         close = getattr(self.runtime, "close", None)
         if close is not None and self.cfg.flight.policy:
             try:
                 close()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as e:  # noqa: BLE001 - closing must not mask the exit code
+                self.say(f"warning: policy runtime close failed ({e!r})")
 
 
 def run_app(cfg: AppConfig, **kw) -> int:

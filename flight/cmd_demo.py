@@ -308,6 +308,7 @@ def _warm_compiled_kernels(warnings: list[str]) -> None:
 def run_demo_sitl(args) -> dict:
     """The SITL path: world here, one `aircap fly` subprocess per drone."""
     import asyncio
+    import contextlib
     import os
     import subprocess
 
@@ -410,10 +411,10 @@ fence_margin_m = 1.5
         try:
             for p in procs:
                 while p.returncode is None and time.monotonic() < deadline and not sim.done():
-                    try:
+                    # The 1 s timeout is the poll period, not an error: the loop re-checks the
+                    # deadline and the simulator between waits.
+                    with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(p.wait(), 1.0)
-                    except TimeoutError:
-                        pass
                 if p.returncode is None:
                     p.terminate()  # SIGTERM: the app lands and exits
                     try:

@@ -53,13 +53,7 @@ def build_config(args):
     """Config file (if any) + flags -> AppConfig; ValueError on a bad value."""
     from dataclasses import replace
 
-    from aircap.flight.config import (
-        AppConfig,
-        DroneConfig,
-        SwarmConfig,
-        config_from_dict,
-        load_config,
-    )
+    from aircap.flight.config import DroneConfig, config_from_dict, load_config
 
     cfg = load_config(args.config) if args.config else config_from_dict({"drone": {}}, "<flags>")
     fl = cfg.flight
@@ -102,9 +96,8 @@ def build_config(args):
             fl = replace(fl, pose_source="mocap")
     sw = cfg.swarm
     if args.swarm_bind or args.peer:
-        sw = SwarmConfig(enabled=True, bind=args.swarm_bind or sw.bind,
-                         peers=tuple(args.peer) or sw.peers, signing_key_hex=sw.signing_key_hex,
-                         rate_hz=sw.rate_hz)
+        sw = replace(sw, enabled=True, bind=args.swarm_bind or sw.bind,
+                     peers=tuple(args.peer) or sw.peers)
     DroneConfig.__post_init__(drones[0])
     det = cfg.detector
     dk = {}
@@ -115,9 +108,8 @@ def build_config(args):
             dk[key] = v
     if dk:
         det = replace(det, **dk)
-    return AppConfig(drones=tuple(drones), flight=fl, swarm=sw, mocap=cfg.mocap,
-                     follow_target=cfg.follow_target, source=cfg.source, safety=cfg.safety,
-                     failsafe=cfg.failsafe, detector=det)
+    # replace(): every other table ([integrity], [plausibility], ...) kept as loaded
+    return replace(cfg, drones=tuple(drones), flight=fl, swarm=sw, detector=det)
 
 
 def run(args) -> int:
@@ -131,6 +123,22 @@ def run(args) -> int:
     if args.check:
         print(f"config ok: {len(cfg.drones)} drone(s), policy {cfg.flight.policy}, "
               f"fence {cfg.flight.fence or '(none)'}")
+        feeds = cfg.feed_signing()
+        for name, signed in feeds.items():
+            print(f"feed {name}: {'signed' if signed else 'UNSIGNED'}")
+        for d in cfg.drones:
+            if d.vehicle in ("px4", "ardupilot"):
+                print(f"vehicle link drone {d.id}: "
+                      f"{'signed' if d.signing_key_hex else 'unsigned'}")
+        unsigned = [k for k, v in feeds.items() if not v]
+        if unsigned and cfg.flight.require_signed_feeds:
+            print(f"aircap fly: refused: flight.require_signed_feeds is set and "
+                  f"{', '.join(unsigned)} {'is' if len(unsigned) == 1 else 'are'} unsigned",
+                  file=sys.stderr)
+            return X.PREFLIGHT_REFUSED
+        if unsigned:
+            print(f"warning: unsigned feed(s) {', '.join(unsigned)}: any sender on the "
+                  f"network can move the person or a teammate (bench use only)")
         return X.OK
     from aircap.flight.app import run_app
 

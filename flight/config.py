@@ -43,6 +43,30 @@ def _addr(owner: str, name: str, v) -> None:
         raise ValueError(f"{owner}.{name} must be a host name or IP address, got {v!r}")
 
 
+def _signing_key(owner: str, text) -> None:
+    """A MAVLink 2 signing key: 32 bytes as 64 hex digits ("" = unsigned)."""
+    if not isinstance(text, str):
+        raise ValueError(f"{owner}.signing_key_hex must be a string of 64 hex digits")
+    if not text:
+        return
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise ValueError(f"{owner}.signing_key_hex must be hex digits") from None
+    if len(key) != 32:
+        raise ValueError(f"{owner}.signing_key_hex must be 32 bytes (64 hex digits), "
+                         f"got {len(key)}")
+
+
+def _allow_sources(owner: str, entries) -> None:
+    from aircap.flight.mavwire import SourceAllowList
+
+    if isinstance(entries, str) or not isinstance(entries, tuple | list):
+        raise ValueError(f"{owner}.allow_sources must be a list of addresses, networks or "
+                         f"address:port, e.g. [\"127.0.0.1\", \"10.0.0.0/24\"]")
+    SourceAllowList(entries, f"{owner}.allow_sources")
+
+
 def parse_hostport(text: str, owner: str = "config") -> tuple[str, int]:
     """'127.0.0.1:15000' -> ('127.0.0.1', 15000); ValueError naming the owner otherwise."""
     host, sep, port = str(text).rpartition(":")
@@ -88,7 +112,14 @@ class TelloConfig:
 
 @dataclass(frozen=True)
 class DroneConfig:
-    """One vehicle: what it is and how to reach it."""
+    """One vehicle: what it is and how to reach it.
+
+    ``signing_key_hex``: the vehicle link's 32-byte MAVLink 2 signing key (64 hex digits),
+    the one the autopilot holds (SETUP_SIGNING); when set, MAVSDK talks to the vehicle
+    through :mod:`aircap.flight.signing_relay` (outgoing frames signed, unsigned, forged or
+    replayed incoming frames dropped and counted). ArduPilot only: PX4 v1.14 does not
+    implement signing. ``signing_link_id``: the link id signed into outgoing frames.
+    """
 
     id: int = 1
     vehicle: str = "px4"
@@ -97,6 +128,8 @@ class DroneConfig:
     start_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # kinematic vehicle only
     start_yaw_rad: float = 0.0
     log: str = ""  # flight-log path; "" = <flight.log_dir>/drone<id>.parquet
+    signing_key_hex: str = ""  # vehicle-link MAVLink 2 signing key; "" = unsigned
+    signing_link_id: int = 0  # 0..255
 
     def __post_init__(self):
         if not (isinstance(self.id, int) and not isinstance(self.id, bool) and 1 <= self.id <= 249):
@@ -112,6 +145,45 @@ class DroneConfig:
             raise ValueError("drone.start_enu_m must be 3 finite numbers (ENU m)")
         if not math.isfinite(self.start_yaw_rad):
             raise ValueError("drone.start_yaw_rad must be finite")
+        self._check_signing()
+
+    def _check_signing(self) -> None:
+        n = self.signing_link_id
+        if not (isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 255):
+            raise ValueError(f"drone.signing_link_id must be an int in 0..255, got {n!r}")
+        k = self.signing_key_hex
+        if not isinstance(k, str):
+            raise ValueError("drone.signing_key_hex must be a string of 64 hex digits")
+        if not k:
+            return
+        try:
+            key = bytes.fromhex(k)
+        except ValueError:
+            raise ValueError("drone.signing_key_hex must be hex digits (64 of them: a 32-byte "
+                             "MAVLink 2 signing key)") from None
+        if len(key) != 32:
+            raise ValueError(f"drone.signing_key_hex must be 32 bytes (64 hex digits), "
+                             f"got {len(key)} bytes")
+        if self.vehicle == "px4":
+            raise ValueError(
+                "drone.signing_key_hex: PX4 v1.14 does not implement MAVLink 2 signing (it "
+                "neither checks signatures nor signs what it sends, so a signed link would "
+                "drop all its telemetry); remove the key for vehicle = \"px4\" "
+                "(docs/fly-px4.md, 'Signing the vehicle link')")
+        if self.vehicle != "ardupilot":
+            raise ValueError(f"drone.signing_key_hex: vehicle link signing is for "
+                             f"vehicle = \"ardupilot\", not {self.vehicle!r}")
+        from aircap.flight.signing_relay import parse_udp_url
+
+        try:
+            parse_udp_url(self.url)
+        except ValueError as e:
+            raise ValueError(f"drone.url: {e} (needed with drone.signing_key_hex)") from None
+
+    @property
+    def signing_key(self) -> bytes | None:
+        """The vehicle link's signing key, or None (unsigned)."""
+        return bytes.fromhex(self.signing_key_hex) if self.signing_key_hex else None
 
 
 @dataclass(frozen=True)
@@ -146,6 +218,9 @@ class FlightConfig:
     control_socket: str = ""  # unix socket for `aircap policy swap`; "" = the runtime's default
     arm_timeout_s: float = 60.0  # ArduPilot refuses to arm until its EKF uses GPS: retried
     watch_dir: str = ""  # a folder whose new .onnx files are swapped in; "" = off
+    # Feeds that steer the team (person feed, mocap, swarm) must be MAVLink-2 signed: an
+    # unsigned one refuses the flight (false: a warning at pre-flight and in --check).
+    require_signed_feeds: bool = False
     # Team size the policy must have been trained for; 0 = the drones of this process plus
     # the swarm peers. 1 lets single-drone policies (1.x) fly each drone of a team on its
     # own (teammates then only matter to the safety layer).
@@ -186,8 +261,9 @@ class SwarmConfig:
 
     ``bind`` is where this process listens; ``peers`` where it sends. With several drones
     in one process each drone gets ``bind`` port + index. ``signing_key_hex``: 32-byte
-    MAVLink 2 signing key (64 hex digits); when set, unsigned or badly signed packets are
-    dropped and counted.
+    MAVLink 2 signing key (64 hex digits); when set, unsigned, badly signed or replayed
+    packets are dropped and counted. ``allow_sources``: the peers' addresses (or
+    networks) that may send; empty = any.
     """
 
     enabled: bool = False
@@ -195,18 +271,14 @@ class SwarmConfig:
     peers: tuple[str, ...] = ()
     signing_key_hex: str = ""
     rate_hz: float = 10.0
+    allow_sources: tuple[str, ...] = ()
 
     def __post_init__(self):
         parse_hostport(self.bind, "swarm.bind")
         for p in self.peers:
             parse_hostport(p, "swarm.peers")
-        if self.signing_key_hex:
-            try:
-                key = bytes.fromhex(self.signing_key_hex)
-            except ValueError:
-                raise ValueError("swarm.signing_key_hex must be hex digits") from None
-            if len(key) != 32:
-                raise ValueError("swarm.signing_key_hex must be 32 bytes (64 hex digits)")
+        _signing_key("swarm", self.signing_key_hex)
+        _allow_sources("swarm", self.allow_sources)
         _finite_pos("swarm", "rate_hz", self.rate_hz)
 
     @property
@@ -216,11 +288,19 @@ class SwarmConfig:
 
 @dataclass(frozen=True)
 class FeedConfig:
-    """A MAVLink UDP feed we listen to (mocap ODOMETRY, or FOLLOW_TARGET)."""
+    """A MAVLink UDP feed we listen to (mocap ODOMETRY, or FOLLOW_TARGET).
+
+    ``signing_key_hex``: the feed's MAVLink 2 signing key (64 hex digits); when set, only
+    frames signed with it and newer than their stream's last are read, the rest dropped
+    and counted (unsigned / forged / replayed). ``allow_sources``: sender addresses or
+    networks (``"10.0.0.5"``, ``"10.0.0.0/24"``, ``"127.0.0.1:14651"``); empty = any.
+    """
 
     bind: str = "127.0.0.1:14600"
     person_id: int = 0  # mocap body id of the person
     sysid: int = 250  # FOLLOW_TARGET sender system id (0 = any)
+    signing_key_hex: str = ""
+    allow_sources: tuple[str, ...] = ()
 
     def __post_init__(self):
         parse_hostport(self.bind, "feed.bind")
@@ -228,6 +308,17 @@ class FeedConfig:
             raise ValueError("feed.person_id must be an int 0..255")
         if not (isinstance(self.sysid, int) and 0 <= self.sysid <= 255):
             raise ValueError("feed.sysid must be an int 0..255")
+        _signing_key("feed", self.signing_key_hex)
+        _allow_sources("feed", self.allow_sources)
+
+    @property
+    def signing_key(self) -> bytes | None:
+        return bytes.fromhex(self.signing_key_hex) if self.signing_key_hex else None
+
+    def allow_list(self):
+        from aircap.flight.mavwire import SourceAllowList
+
+        return SourceAllowList(self.allow_sources)
 
 
 @dataclass(frozen=True)
@@ -248,6 +339,9 @@ class AppConfig:
     # pinned_sha256 = ["..."], public_keys_hex = ["..."] for Ed25519 NAME.onnx.sig files);
     # enforced at load and before every swap.
     integrity: tuple[tuple[str, object], ...] = ()
+    # [plausibility]: aircap.safety.plausibility PlausibilityConfig fields (the gate on
+    # every person and teammate estimate).
+    plausibility: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
         if not self.drones:
@@ -261,9 +355,32 @@ class AppConfig:
             raise ValueError("flight.person_source = \"detector\" needs detector.camera (a "
                              "stream URL; {index} / {id} name the drone), e.g. "
                              "aircap fly --target detector --camera http://127.0.0.1:8554/cam/0")
-        self.safety_config()  # raise now (ValueError naming the key) rather than at arming
+        sc = self.safety_config()  # raise now (ValueError naming the key) rather than at arming
         self.failsafe_config()
         self.integrity_config()
+        pc = self.plausibility_config()
+        if pc.person_max_speed_m_s > sc.person_max_speed_m_s:
+            raise ValueError(
+                f"plausibility.person_max_speed_m_s ({pc.person_max_speed_m_s:g}) must not "
+                f"exceed safety.person_max_speed_m_s ({sc.person_max_speed_m_s:g}): the "
+                f"keep-out grows with an estimate's age at the safety layer's speed")
+
+    def plausibility_config(self):
+        from aircap.safety.plausibility import PlausibilityConfig
+
+        return PlausibilityConfig.from_dict(dict(self.plausibility), "[plausibility]")
+
+    def feed_signing(self) -> dict[str, bool]:
+        """Each feed this config listens to that steers the team -> whether it is signed."""
+        fl = self.flight
+        out = {}
+        if fl.person_source == "follow_target":
+            out["follow_target"] = bool(self.follow_target.signing_key_hex)
+        if fl.person_source == "mocap" or fl.pose_source == "mocap":
+            out["mocap"] = bool(self.mocap.signing_key_hex)
+        if self.swarm.enabled:
+            out["swarm"] = bool(self.swarm.signing_key_hex)
+        return out
 
     def safety_config(self):
         """aircap.safety SafetyConfig from [safety] (tick_s defaults to the policy period)."""
@@ -317,7 +434,7 @@ def config_from_dict(d: dict, source: str = "<dict>") -> AppConfig:
     """Build an AppConfig from a parsed TOML document; ValueError names source and field."""
     try:
         allowed = {"drone", "drones", "flight", "swarm", "mocap", "follow_target", "safety",
-                   "failsafe", "detector", "integrity"}
+                   "failsafe", "detector", "integrity", "plausibility"}
         for k in d:
             if k not in allowed:
                 raise ValueError(f"unknown table [{k}] (known: {', '.join(sorted(allowed))})")
@@ -337,7 +454,7 @@ def config_from_dict(d: dict, source: str = "<dict>") -> AppConfig:
                 FeedConfig, {"bind": "127.0.0.1:14650", **d["follow_target"]}, "follow_target")
         if "detector" in d:
             kw["detector"] = _build(DetectorConfig, d["detector"], "detector")
-        for t in ("safety", "failsafe", "integrity"):
+        for t in ("safety", "failsafe", "integrity", "plausibility"):
             if t in d:
                 if not isinstance(d[t], dict):
                     raise ValueError(f"[{t}] must be a table")

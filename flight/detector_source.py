@@ -232,7 +232,7 @@ class DetectorCore:
         self._lock = threading.Lock()
         self.counters = {"frames": 0, "bad_frames": 0, "no_pose": 0, "empty": 0,
                          "detected": 0, "detector_errors": 0, "stamped": 0, "foreign_stamps": 0,
-                         "coasted": 0, "coast_lost": 0, "orbit_ticks": 0}
+                         "coasted": 0, "coast_lost": 0, "orbit_ticks": 0, "pose_errors": 0}
         cam = cfg.camera_config
         # the smaller half field of view (the Firefly's vertical 20 deg): the frame's margin
         self._tan_half_fov = min(cam.width_px / (2 * cam.fx_px), cam.height_px / (2 * cam.fy_px))
@@ -451,8 +451,9 @@ class DetectorPersonSource:
                 continue
             try:
                 core.add_pose(self.pose_of(drone_id))  # also before take-off, between ticks
-            except Exception:  # noqa: BLE001 - a link without state yet
-                pass
+            except Exception as e:  # noqa: BLE001 - a link whose state() failed: no pose now
+                core.counters["pose_errors"] += 1
+                core.last_error = f"pose: {e}"
             try:
                 frame = grab(now)
             except Exception as e:  # noqa: BLE001 - a grabber failure is a missing frame

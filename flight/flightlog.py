@@ -27,8 +27,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 _STRING_COLS = ("policy_sha256", "failsafe", "reasons", "interventions", "phase")
-_INT_COLS = ("drone_id", "tick", "teammates_n")
-_BOOL_COLS = ("policy_ok",)
+_INT_COLS = ("drone_id", "tick", "teammates_n", "feed_dropped", "person_gated",
+             "teammates_gated")
+_BOOL_COLS = ("policy_ok", "person_suspect")
 _LIST_COLS = ("obs",)
 
 
@@ -226,6 +227,11 @@ def summary(table: pa.Table) -> dict:
         "interventions": sum(1 for s in d.get("interventions", []) if s),
         "min_person_distance_xy_m": min(person_d) if person_d else math.nan,
         "policies": sorted(set(d.get("policy_sha256", []))),
+        # feed packets dropped (unparsable, unsigned, forged, replayed, wrong source) and
+        # estimates the plausibility gate refused, over the flight (cumulative columns)
+        "feed_dropped": int(d["feed_dropped"][-1]) if n and "feed_dropped" in d else 0,
+        "person_gated": int(d["person_gated"][-1]) if n and "person_gated" in d else 0,
+        "teammates_gated": int(d["teammates_gated"][-1]) if n and "teammates_gated" in d else 0,
     }
 
 

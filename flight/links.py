@@ -13,6 +13,7 @@ benchmark run without any SITL. It is not a flight link.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from abc import ABC, abstractmethod
 
@@ -46,6 +47,11 @@ class VehicleLink(ABC):
     async def upload_fence(self, fence, origin_lla) -> bool:
         """Upload the fence to the autopilot; False if this vehicle has no fence support."""
         return False
+
+    @property
+    def signing(self) -> dict[str, int] | None:
+        """The MAVLink 2 signing relay's counters of a signed vehicle link, else None."""
+        return None
 
     @abstractmethod
     async def arm(self) -> None: ...
@@ -215,8 +221,6 @@ class KinematicLink(VehicleLink):
     async def close(self) -> None:
         if self._task is not None:
             self._task.cancel()
-            try:
+            with contextlib.suppress(asyncio.CancelledError):  # we cancelled it: its normal end
                 await self._task
-            except asyncio.CancelledError:
-                pass
             self._task = None

@@ -34,6 +34,7 @@ setpoints.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import threading
 import time
@@ -46,6 +47,8 @@ from aircap.core.messages import DroneState, VelocityCommand
 from aircap.flight.config import DroneConfig, FlightConfig
 from aircap.flight.links import LinkError, VehicleLink
 from aircap.flight.mavwire import attitude_enu_from_q_ned
+
+_log = logging.getLogger(__name__)  # what the link ignores and goes on without
 
 
 def command_to_body_frd(cmd: VelocityCommand) -> tuple[float, float, float, float]:
@@ -134,17 +137,51 @@ class MavsdkLink(VehicleLink):
         self.send_latency_s: list[float] = []  # set_command -> call returned (bounded)
         self.telemetry_drops = 0
         self.polls = 0
+        key = d.signing_key
+        self._signing_cfg = None
+        if key is not None:
+            from aircap.flight.signing_relay import SigningRelayConfig
+
+            self._signing_cfg = SigningRelayConfig(key, link_id=d.signing_link_id)
+        self._relay = None  # the SigningRelay (kept after close() for its counters)
+
+    @property
+    def signing(self) -> dict[str, int] | None:
+        """The signing relay's counters (flight/signing_relay.py), None on an unsigned link."""
+        r = self._relay
+        return None if r is None else r.counters
 
     # ------------------------------------------------------------------ connection
     async def connect(self) -> None:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
+        url = self.url
+        if self._signing_cfg is not None and (self._relay is None or self._relay.closed):
+            # MAVSDK cannot sign (MAVSDK issue #1060): it talks to the relay on loopback and
+            # the relay, bound where MAVSDK would have been, signs and checks for it (on
+            # its own thread, so the watchdog's emergency hold gets through a hung loop).
+            from aircap.flight.signing_relay_udp import SigningRelay
+
+            try:
+                self._relay = SigningRelay(self._signing_cfg, self.url).start()
+            except OSError as e:
+                raise LinkError(f"signing relay cannot bind {self.url}: {e}") from None
+        if self._relay is not None:
+            url = self._relay.mavsdk_url
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mv = Mavsdk(cfg)
-        await self._mv.add_any_connection(self.url)
+        await self._mv.add_any_connection(url)
         self._system = await self._mv.first_autopilot(self.fl.connect_timeout_s)
         if self._system is None:
-            raise LinkError(f"no autopilot on {self.url} within {self.fl.connect_timeout_s:g} s")
+            extra = ""
+            if self._relay is not None:
+                c = self._relay.counters
+                extra = (f" (signed link: {c['rx_accepted']} frames accepted, "
+                         f"{c['rx_bad_signature']} with a wrong signature, "
+                         f"{c['rx_unsigned']} unsigned, {c['rx_replayed']} replayed, "
+                         f"{c['rx_stale']} stale: is the vehicle's key drone.signing_key_hex?)")
+            raise LinkError(f"no autopilot on {self.url} within "
+                            f"{self.fl.connect_timeout_s:g} s{extra}")
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.geofence import GeofenceAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
@@ -166,8 +203,9 @@ class MavsdkLink(VehicleLink):
                 continue
             try:  # ArduPilot streams only what is asked for; PX4 may refuse some: fine
                 await asyncio.wait_for(fn(hz), 2.0)
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as e:  # noqa: BLE001
+                _log.warning("drone %d: telemetry %s(%g Hz) failed (%r): the autopilot's own "
+                             "rate applies", self.drone_id, setter, hz, e)
         from mavsdk.plugins.offboard import Offboard
         from mavsdk.plugins.telemetry import Telemetry
 
@@ -354,8 +392,8 @@ class MavsdkLink(VehicleLink):
                 try:
                     await self._ardupilot_arm_in_guided()
                     return
-                except Exception:  # noqa: BLE001 - EKF not ready yet, etc.: retried
-                    pass
+                except Exception as e:  # noqa: BLE001 - EKF not ready yet, etc.: retried
+                    _log.info("drone %d: arm in GUIDED refused (%r): retrying", self.drone_id, e)
             else:
                 try:
                     await self.action.arm()
@@ -396,14 +434,32 @@ class MavsdkLink(VehicleLink):
                     if self.vehicle_mode != "OFFBOARD":
                         break
                     await asyncio.sleep(0.1)
-            except Exception:  # noqa: BLE001 - takeoff changes the mode anyway
-                pass
+            except Exception as e:  # noqa: BLE001 - takeoff changes the mode anyway
+                _log.warning("drone %d: offboard stop after arming failed (%r): the take-off "
+                             "changes the mode", self.drone_id, e)
 
     async def takeoff(self, altitude_m: float) -> None:
+        """Set the take-off altitude, then command the take-off.
+
+        PX4 climbs to its MIS_TAKEOFF_ALT parameter, which ``set_takeoff_altitude`` writes:
+        if that fails the vehicle would climb to whatever the parameter holds (2.5 m by
+        default), so the take-off is refused with a :class:`LinkError` (the app lands and
+        logs ``takeoff_refused``). On ArduPilot MAVSDK sends the altitude in the take-off
+        command itself (MAV_CMD_NAV_TAKEOFF param 7, ``takeoff_async_apm``), so a failure
+        is logged, kept in :attr:`takeoff_altitude_error`, and the take-off goes on.
+        """
+        self.takeoff_altitude_error = ""
         try:
             await self.action.set_takeoff_altitude(float(altitude_m))
-        except Exception:  # noqa: BLE001 - ArduPilot has no such parameter via MAVSDK
-            pass
+        except Exception as e:  # noqa: BLE001 - MAVSDK's ActionError(result=...), a timeout
+            if self.kind != "ardupilot":
+                raise LinkError(f"drone {self.drone_id}: set_takeoff_altitude({altitude_m:g} m) "
+                                f"failed ({e!r}): not taking off, the vehicle would climb to "
+                                f"its own MIS_TAKEOFF_ALT") from None
+            self.takeoff_altitude_error = repr(e)
+            _log.warning("drone %d: set_takeoff_altitude(%g m) failed (%r); ArduPilot takes "
+                         "the altitude from the take-off command: taking off", self.drone_id,
+                         altitude_m, e)
         await self.action.takeoff()
 
     async def start_offboard(self) -> None:
@@ -493,8 +549,9 @@ class MavsdkLink(VehicleLink):
             self.mode = "stopping"
             try:
                 await asyncio.wait_for(self.offboard.stop(), self.fl.command_timeout_s)
-            except Exception:  # noqa: BLE001 - the next command changes the mode anyway
-                pass
+            except Exception as e:  # noqa: BLE001 - the next command changes the mode anyway
+                _log.warning("drone %d: offboard stop failed (%r): the next command changes "
+                             "the mode", self.drone_id, e)
 
     async def hold(self) -> None:
         await self._stop_offboard()
@@ -542,9 +599,13 @@ class MavsdkLink(VehicleLink):
         for t in self._tasks:
             try:
                 await t
-            except (asyncio.CancelledError, Exception):  # noqa: BLE001
-                pass
+            except (asyncio.CancelledError, Exception) as e:  # noqa: BLE001 - closing: never raised
+                if not isinstance(e, asyncio.CancelledError):  # cancelled just above: its normal end
+                    _log.warning("drone %d: link task %s had failed: %r", self.drone_id,
+                                 t.get_name(), e)
         self._tasks.clear()
         if self._mv is not None:
             self._mv.destroy()
             self._mv = None
+        if self._relay is not None:  # after MAVSDK: it keeps the counters for the summary
+            await asyncio.get_running_loop().run_in_executor(None, self._relay.close)

@@ -23,7 +23,12 @@ from collections import deque
 from dataclasses import dataclass
 
 from aircap.core.messages import DroneState
-from aircap.flight.mavwire import MavCodec, odometry_from_state, state_from_odometry
+from aircap.flight.mavwire import (
+    MavCodec,
+    SourceAllowList,
+    odometry_from_state,
+    state_from_odometry,
+)
 
 PM_NAME = "aircap_pm"
 _PM_KINDS = ("box", "marker")
@@ -40,15 +45,22 @@ class SwarmCounters:
     measurements_sent: int = 0
     measurements_received: int = 0
     measurements_dropped: int = 0
+    wrong_source: int = 0
+    gated: int = 0  # teammate poses that failed the plausibility gate
 
 
 class SwarmCore:
     """Teammate table of one drone, fed with datagrams."""
 
-    def __init__(self, drone_id: int, signing_key: bytes | None = None, max_teammates: int = 32):
+    def __init__(self, drone_id: int, signing_key: bytes | None = None, max_teammates: int = 32,
+                 allow: SourceAllowList | None = None, gate_limits=None,
+                 unix_offset_s: float | None = None):
         self.drone_id = drone_id
-        self.codec = MavCodec(drone_id, signing_key=signing_key)
+        self.codec = MavCodec(drone_id, signing_key=signing_key, unix_offset_s=unix_offset_s)
         self.max_teammates = max_teammates
+        self.allow = allow if allow is not None else SourceAllowList()
+        self.gate_limits = gate_limits  # aircap.safety.plausibility.Limits, or None
+        self._gates: dict = {}
         self._mates: dict[int, DroneState] = {}
         self.counters = SwarmCounters()
         self._pm: deque = deque(maxlen=64)  # received person measurements, newest kept
@@ -100,10 +112,31 @@ class SwarmCore:
         t_us = int(max(now, 0.0) * 1e6) if math.isfinite(now) else 0
         return self.codec.pack(odometry_from_state(own, t_us), now)
 
-    def receive(self, data: bytes, now: float) -> int:
+    def _plausible(self, st: DroneState) -> bool:
+        if self.gate_limits is None:
+            return True
+        g = self._gates.get(st.drone_id)
+        if g is None:
+            from aircap.safety.plausibility import PlausibilityGate
+
+            g = self._gates[st.drone_id] = PlausibilityGate(self.gate_limits)
+        if g.offer(st):
+            return True
+        self.counters.gated += 1
+        return False
+
+    @property
+    def suspect_teammates(self) -> tuple[int, ...]:
+        """Ids of teammates whose latest poses failed the plausibility gate."""
+        return tuple(sorted(i for i, g in self._gates.items() if g.suspect))
+
+    def receive(self, data: bytes, now: float, addr=None) -> int:
         """Take one datagram; returns how many teammate updates it carried."""
+        if not self.allow.allows(addr):
+            self.counters.wrong_source += 1
+            return 0
         n = 0
-        for m in self.codec.parse(data):
+        for m in self.codec.parse(data, now):
             typ = m.get_type()
             if typ == "DEBUG_FLOAT_ARRAY" and m.get_srcSystem() != self.drone_id:
                 pm = self._decode_measurement(m, now)
@@ -127,6 +160,8 @@ class SwarmCore:
             if st is None:
                 self.counters.dropped += 1
                 continue
+            if not self._plausible(st):
+                continue
             self._mates[sid] = st
             self.counters.received += 1
             n += 1
@@ -136,9 +171,11 @@ class SwarmCore:
         """A teammate flown by this same process: no wire, stamped on arrival like the rest."""
         if state.drone_id == self.drone_id or not state.is_finite():
             return
-        self._mates[state.drone_id] = DroneState(now, state.drone_id, state.position_enu_m,
-                                                 state.velocity_enu_m_s, state.yaw_rad,
-                                                 state.roll_rad, state.pitch_rad)
+        st = DroneState(now, state.drone_id, state.position_enu_m, state.velocity_enu_m_s,
+                        state.yaw_rad, state.roll_rad, state.pitch_rad)
+        if not self._plausible(st):
+            return
+        self._mates[state.drone_id] = st
         self.counters.received += 1
 
     def teammates(self, now: float) -> tuple[tuple[DroneState, float], ...]:
@@ -148,15 +185,19 @@ class SwarmCore:
     @property
     def bad_packets(self) -> int:
         c = self.codec.counters
-        return c.bad + c.rejected_signature + self.counters.dropped
+        return c.bad + c.rejected_signature + self.counters.dropped + self.counters.wrong_source
 
 
 class _Proto(asyncio.DatagramProtocol):
     def __init__(self, on_data):
         self.on_data = on_data
+        self.handler_errors = 0
 
     def datagram_received(self, data, addr):
-        self.on_data(data)
+        try:
+            self.on_data(data, addr)
+        except Exception:  # noqa: BLE001 - a core bug must not kill the socket; counted
+            self.handler_errors += 1
 
     def error_received(self, exc):  # ICMP port unreachable from a peer not yet up: ignore
         pass
@@ -180,7 +221,7 @@ class SwarmChannel:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         self._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Proto(lambda d: self.core.receive(d, self.clock.now())),
+            lambda: _Proto(lambda d, a: self.core.receive(d, self.clock.now(), a)),
             local_addr=self.bind)
 
     def send(self, own: DroneState, now: float) -> None:

@@ -112,6 +112,7 @@ class TelloCounters:
     states: int = 0
     bad_states: int = 0
     keepalives: int = 0
+    send_errors: int = 0  # datagrams the socket refused (OSError): the client's retries cover them
 
 
 @dataclass

@@ -11,12 +11,16 @@ at the loop rate. A Tello has no return-to-home: ``return`` lands.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
 import math
 
 from aircap.core.messages import DroneState, VelocityCommand
 from aircap.flight.config import DroneConfig, FlightConfig
 from aircap.flight.links import LinkError, VehicleLink
 from aircap.flight.tello_client import TelloClient, velocity_to_rc
+
+_log = logging.getLogger(__name__)
 
 
 class _Proto(asyncio.DatagramProtocol):
@@ -72,12 +76,11 @@ class TelloLink(VehicleLink):
                 try:
                     self._cmd_tr.sendto(d)
                 except OSError:
-                    pass
+                    self.client.counters.send_errors += 1  # a command is retried, rc re-sent
             self._wake.clear()
-            try:
+            # The 50 ms timeout is the pump's period, not an error: the client polls again.
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), 0.05)
-            except TimeoutError:
-                pass
 
     # Motion commands answer when the motion is done (seconds) and must never be re-sent
     # (a second "takeoff" gets "error Already flying"): long timeout, no retry.
@@ -173,8 +176,10 @@ class TelloLink(VehicleLink):
         if tr is not None:
             try:
                 tr.get_extra_info("socket").send(b"rc 0 0 0 0")
-            except OSError:
-                pass
+            except OSError as e:  # the watchdog's hold did not go out: say so, from this thread
+                self.client.counters.send_errors += 1
+                _log.warning("drone %d: watchdog hold 'rc 0 0 0 0' not sent (%r)",
+                             self.drone_id, e)
         self.mode = "hold (watchdog)"
 
     def state(self) -> DroneState | None:
@@ -193,10 +198,8 @@ class TelloLink(VehicleLink):
             ct.cancel()
         if self._task is not None:
             self._task.cancel()
-            try:
+            with contextlib.suppress(asyncio.CancelledError):  # we cancelled it: its normal end
                 await self._task
-            except asyncio.CancelledError:
-                pass
         for tr in (self._cmd_tr, self._state_tr):
             if tr is not None:
                 tr.close()

@@ -12,12 +12,12 @@ class _Proto(asyncio.DatagramProtocol):
     def datagram_received(self, data, addr):
         self.feed.datagrams += 1
         try:
-            self.feed.on_datagram(data, self.feed.clock.now())
+            self.feed.on_datagram(data, self.feed.clock.now(), addr)
         except Exception:  # noqa: BLE001 - a core bug must not kill the socket
             self.feed.handler_errors += 1
 
-    def error_received(self, exc):
-        pass
+    def error_received(self, exc):  # ICMP errors of a connected peer: counted, harmless
+        self.feed.socket_errors += 1
 
 
 class UdpFeed:
@@ -27,6 +27,7 @@ class UdpFeed:
         self.clock = clock
         self.datagrams = 0
         self.handler_errors = 0
+        self.socket_errors = 0
         self.transport = None
 
     async def start(self) -> None:

@@ -62,7 +62,7 @@ class CameraScene:
         if msg.time_usec > 0:
             self.body_t[bid] = msg.time_usec * 1e-6
 
-    def receive(self, data: bytes, now: float) -> None:
+    def receive(self, data: bytes, now: float, addr=None) -> None:
         before = self.mocap.bodies.get(self.mocap.person_id)
         self.mocap.receive(data, now)
         p = self.mocap.bodies.get(self.mocap.person_id)

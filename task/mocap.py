@@ -32,9 +32,14 @@ Pieces (shapes: N scenes, K cameras, J = 14 joints; world ENU, metres, pixels):
   joint and falls back to the fused single-view estimate elsewhere.
 - ``joint_error``: d_J (mean joint error, paper eq. for r_SPIN) or the weighted d_W.
 
-``MocapBackend`` is the seam a real estimator implements later; ``SimulatedBackend`` wraps
-the functions here. Every random draw comes from the injected ``numpy.random.Generator``
-with shapes that do not depend on the data (same seed, same result).
+``MocapBackend`` names the four separate pieces (2-D detection, triangulation, single- and
+multi-view estimates) as a Protocol and ``SimulatedBackend`` wraps the functions here behind
+it, but nothing takes a backend today: the environment (task/env.py) calls ``scene_errors``
+below directly, so a real estimator cannot be plugged into the task model through this
+Protocol (only tests/test_mocap.py uses ``SimulatedBackend``). The seam the environment has
+is ``scene_errors``'s contract (the per-scene error arrays its rewards read), called by name.
+Every random draw comes from the injected ``numpy.random.Generator`` with shapes that do not
+depend on the data (same seed, same result).
 
 Calibration (Firefly camera, drones at 8 m altitude aimed at the pelvis, mean d_J over
 4000 seeded draws; reproduce with the helpers in tests/test_mocap.py):
@@ -1892,10 +1897,11 @@ def joint_error(est, valid, truth, weights=None) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
-# The seam for a real estimator
+# The separate pieces as a Protocol (not taken by the environment: see the module docstring)
 # --------------------------------------------------------------------------------------
 class MocapBackend(Protocol):
-    """What the task model needs from a MoCap back-end (simulated here, real later)."""
+    """The separate MoCap pieces as one interface. Nothing in the task model takes one: the
+    environment calls :func:`scene_errors` directly, so this is not (yet) a plug-in point."""
 
     def detect_2d(self, joints, cam_pos, r_world_cam, person_yaw): ...
     def triangulate(self, uv, visible, cam_pos, r_world_cam): ...
@@ -1904,7 +1910,8 @@ class MocapBackend(Protocol):
 
 
 class SimulatedBackend:
-    """The model of this module behind the MocapBackend seam (owns its rng)."""
+    """The model of this module behind the MocapBackend Protocol (owns its rng); used by
+    tests only, the environment does not go through it."""
 
     def __init__(self, cfg: MocapModelConfig, camera: CameraConfig, rng: np.random.Generator):
         self.cfg, self.camera, self.rng = cfg, camera, rng

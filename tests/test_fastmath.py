@@ -126,26 +126,104 @@ def test_arcsin_error_in_ulp():
     assert z[2] == math.pi / 2 and z[3] == -math.pi / 2
 
 
+# numba calls libm through a loaded address (movabsq $sin, %reg; callq *%reg); a direct call
+# would name it (callq sin)
+_LIBM_CALL = re.compile(r"(?:\$|\bcall[lq]?\s+)(sin|cos|tan|asin|acos|atan|atan2|sincos|exp|expm1|"
+                        r"log|log1p|tanh|pow)f?\b")
+# packed-double arithmetic (SSE2 mulpd, AVX vmulpd, FMA vfmadd231pd...) and its operands
+_PACKED_DOUBLE = re.compile(r"^\s*v?(?:mul|add|sub|div|min|max|fn?m(?:add|sub)\d*)pd\s+(.*)$", re.M)
+_REG_BITS = {"xmm": 128, "ymm": 256, "zmm": 512}
+
+
+def _simd_report() -> dict:
+    """For each loop over sincos / arcsin / exp / one_minus_tanh / arctan2: the widest vector
+    register (bits) its packed-double arithmetic uses (0: none, a scalar loop) and the libm
+    functions it still calls. Compiled for numba's target (the host, or NUMBA_CPU_NAME /
+    NUMBA_CPU_FEATURES), never run, so the target need not be this CPU."""
+    from numba import typeof
+
+    arr = typeof(np.zeros(8))
+    out = {}
+    for fn, n_args in ((_sincos_loop, 3), (_arcsin_loop, 2), (_exp_loop, 3), (_atan2_loop, 3)):
+        fresh = njit(fn.py_func, error_model="numpy")  # (no assembly for cached code)
+        fresh.compile((arr,) * n_args)
+        asm = fresh.inspect_asm(fresh.signatures[0])
+        regs = {r for ops in _PACKED_DOUBLE.findall(asm) for r in re.findall(r"%([xyz]mm)\d+", ops)}
+        out[fn.__name__] = {"vector_bits": max((_REG_BITS[r] for r in regs), default=0),
+                            "libm_calls": sorted(set(_LIBM_CALL.findall(asm)))}
+    return out
+
+
+def _target_min_vector_bits() -> int:
+    """The vector width numba's x86-64 target offers for doubles: 256 with AVX (ymm; an
+    AVX-512 CPU uses zmm or, where LLVM prefers 256-bit vectors, ymm), 128 with SSE4.1
+    (xmm; baseline SSE2 lacks the blends the branch-free arctan2 needs), 0 if unknown."""
+    from numba.core import config
+
+    feats = config.CPU_FEATURES
+    if feats is None:
+        import llvmlite.binding as ll
+
+        feats = ll.get_host_cpu_features().flatten()
+    feats = feats.split(",")
+    if "+avx" in feats and config.ENABLE_AVX:
+        return 256
+    return 128 if "+sse4.1" in feats else 0
+
+
+def _assert_vectorised(report: dict, min_bits: int) -> None:
+    for name, r in report.items():
+        assert not r["libm_calls"], f"{name} still calls libm: {r['libm_calls']}"
+        assert r["vector_bits"] >= min_bits, (
+            f"{name}: packed doubles at {r['vector_bits']} bits, the target offers {min_bits}")
+
+
 def test_loops_compile_to_simd():
     """The point of the module: a loop over sincos / arcsin / exp / arctan2 has no libm call
-    left and runs on 256-bit registers (where the CPU has AVX2, as numba targets the host)."""
+    left and is vectorised at the width the target offers (xmm, ymm or zmm packed doubles:
+    which register LLVM picks depends on the CPU, AVX2 or AVX-512, and is not the test's)."""
+    min_bits = _target_min_vector_bits()
+    if not min_bits:
+        pytest.skip("not an x86-64 target with SSE4.1 or AVX (or its features come from "
+                    "NUMBA_CPU_NAME alone): the targets are tested below")
+    _assert_vectorised(_simd_report(), min_bits)
+
+
+# Two x86-64 targets chosen through numba's NUMBA_CPU_NAME, with NUMBA_CPU_FEATURES empty (the
+# CPU's own features, not this host's): AVX-512 (Zen 4: LLVM uses %zmm, which the old
+# "vmulpd ... %ymm" check missed) and AVX2 (Zen 3: %ymm).
+@pytest.mark.parametrize("cpu, avx512", [("znver4", True), ("znver3", False)])
+def test_loops_vectorise_on_avx512_and_avx2_targets(cpu, avx512, tmp_path):
+    """The check above on a given target CPU, in a subprocess (numba reads the target at
+    import), whatever CPU runs the suite: nothing is executed, only compiled."""
+    import json
+    import os
+    import platform
+    import subprocess
+    import sys
+    from pathlib import Path
+
     import llvmlite.binding as ll
 
-    if "avx2" not in ll.get_host_cpu_features().flatten():
-        pytest.skip("no AVX2 on this CPU")
-    x = np.zeros(8)
-    for fn, args in (
-        (_sincos_loop, (x, x.copy(), x.copy())),
-        (_arcsin_loop, (x, x.copy())),
-        (_exp_loop, (x, x.copy(), x.copy())),
-        (_atan2_loop, (x, x.copy(), x.copy())),
-    ):
-        fresh = njit(fn.py_func, error_model="numpy")  # (no assembly for cached code)
-        fresh(*args)
-        asm = fresh.inspect_asm(fresh.signatures[0])
-        assert re.search(r"vmulpd\s+[^\n]*%ymm", asm), fn.__name__
-        # numba calls libm through a loaded address: movabsq $sin, %reg; callq *%reg
-        assert not re.search(r"\$(sin|cos|asin|sincos|exp|tanh|atan2)\b", asm), fn.__name__
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("x86-64 targets")
+    if cpu == "znver4" and ll.llvm_version_info < (16,):
+        pytest.skip("znver4 is in LLVM 16 and later")
+    env = {**os.environ, "NUMBA_CPU_NAME": cpu, "NUMBA_CPU_FEATURES": "",
+           "NUMBA_CACHE_DIR": str(tmp_path / "numba_cache")}
+    env.pop("NUMBA_ENABLE_AVX", None)
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_fastmath as t; "
+            "print(json.dumps(t._simd_report()))")
+    proc = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent)], env=env,
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "not a recognized processor" not in proc.stderr, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    _assert_vectorised(report, 256)
+    widest = max(r["vector_bits"] for r in report.values())
+    # ... and the target was the one asked for, not the host: 512-bit registers on Zen 4
+    # (LLVM's znver4 tuning does not prefer 256-bit vectors), none on Zen 3 (no AVX-512)
+    assert widest == (512 if avx512 else 256), report
 
 
 @njit(cache=True, error_model="numpy")
