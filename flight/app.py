@@ -235,6 +235,13 @@ class FlightApp:
 
             return PlausibilityGate(pc.person_limits())
 
+        def body_gate():  # a drone's pose in the mocap feed: a teammate's limits
+            from aircap.safety.plausibility import PlausibilityGate
+
+            return PlausibilityGate(pc.teammate_limits())
+
+        if not pc.enabled:
+            body_gate = None
         need_mocap = fl.pose_source == "mocap" or fl.person_source == "mocap"
         if need_mocap and self.mocap is None:
             from aircap.flight.mocap import MocapCore
@@ -242,10 +249,10 @@ class FlightApp:
             mc = self.cfg.mocap
             self.mocap = MocapCore(mc.person_id, signing_key=mc.signing_key,
                                    allow=mc.allow_list(), gate=person_gate(),
-                                   unix_offset_s=self._unix_offset())
+                                   unix_offset_s=self._unix_offset(), body_gate=body_gate)
             if self.clock.is_sim and hasattr(self.clock, "update"):
                 self.mocap.time_sink = self.clock.update
-            feed = UdpFeed(parse_hostport(mc.bind), self.mocap.receive, self.clock)
+            feed = UdpFeed(parse_hostport(mc.bind), self.mocap.receive, self.clock, name="mocap")
             await feed.start()
             self.feeds.append(feed)
             self.feed_cores["mocap"] = self.mocap
@@ -261,7 +268,8 @@ class FlightApp:
                                         unix_offset_s=self._unix_offset())
                 if self.clock.is_sim and hasattr(self.clock, "update"):
                     core.time_sink = self.clock.update
-                feed = UdpFeed(parse_hostport(ft.bind), core.receive, self.clock)
+                feed = UdpFeed(parse_hostport(ft.bind), core.receive, self.clock,
+                               name="follow_target")
                 await feed.start()
                 self.feeds.append(feed)
                 self.person_source = core
@@ -637,6 +645,8 @@ class FlightApp:
             dropped += core.bad_packets
             gated += core.gated
             suspect = suspect or core.suspect
+        for feed in self.feeds:  # lost in the kernel (a full receive buffer: a flood)
+            dropped += feed.kernel_dropped + feed.handler_errors
         g = self._person_gates.get(dr.cfg.id)
         if g is not None:
             gated += g.gated
@@ -644,8 +654,10 @@ class FlightApp:
         mates = 0
         sw = dr.swarm.core if dr.swarm is not None else None
         if sw is not None:
-            dropped += sw.bad_packets
+            dropped += sw.bad_packets + dr.swarm.socket.kernel_dropped
             mates = sw.counters.gated
+        if self.mocap is not None:  # drone poses in the mocap feed (own included)
+            mates += self.mocap.bodies_gated
         return {"feed_dropped": dropped, "person_gated": gated, "teammates_gated": mates,
                 "person_suspect": suspect}
 
@@ -657,10 +669,17 @@ class FlightApp:
             return (f"unsigned {c.unsigned}, forged {c.forged}, replayed {c.replayed}, "
                     f"wrong source {c.wrong_source}, unparsable {c.bad}")
 
+        socks = {f.name: f for f in self.feeds}
         for name, core in self.feed_cores.items():
             c = core.counters
+            f = socks.get(name)
+            lost = "" if f is None else (f"; lost in the kernel {f.kernel_dropped}"
+                                         f"{'' if f.counts_kernel_drops else ' (not counted here)'}"
+                                         f"; core errors {f.handler_errors}")
+            bodies = getattr(core, "bodies_gated", None)
             lines.append(f"feed {name} ({'signed' if core.signed else 'UNSIGNED'}): "
-                         f"{core.updates} accepted; dropped {kinds(c)}; gated {core.gated}")
+                         f"{core.updates} accepted; dropped {kinds(c)}; gated {core.gated}"
+                         + ("" if bodies is None else f" (+{bodies} drone poses)") + lost)
         for did, g in self._person_gates.items():
             lines.append(f"[drone {did}] detector estimate: gated {g.gated}")
         for dr in self.drones:
@@ -675,7 +694,8 @@ class FlightApp:
             lines.append(f"[drone {dr.cfg.id}] swarm ({'signed' if sc.codec.signed else 'UNSIGNED'})"
                          f": {sc.counters.received} received; dropped {kinds(c)} "
                          f"(+{sc.counters.wrong_source} wrong source, {sc.counters.dropped} "
-                         f"unusable); gated {sc.counters.gated}")
+                         f"unusable, {dr.swarm.socket.kernel_dropped} lost in the kernel); "
+                         f"gated {sc.counters.gated}")
         return lines
 
     def _after_tick(self, dr: Drone, inp: TickInputs, out, k: int, late: float) -> None:

@@ -8,7 +8,9 @@ arrival, so ages are measured in the loop's time base.
 
 Trust, as for FOLLOW_TARGET (:mod:`aircap.flight.follow_target`): an optional MAVLink 2
 signing key (``[mocap] signing_key_hex``), a source allow-list, and a plausibility gate on
-the person's body; drops are counted by kind.
+the person's body (``gate``) and on every other body (``body_gate``: a factory of one gate
+per body, with a drone's limits), so that a forged or glitching pose of a drone ages
+instead of jumping; drops are counted by kind.
 """
 
 from __future__ import annotations
@@ -22,11 +24,14 @@ from aircap.flight.mavwire import MavCodec, SourceAllowList, state_from_odometry
 class MocapCore:
     def __init__(self, person_id: int = 0, max_bodies: int = 64,
                  signing_key: bytes | None = None, allow: SourceAllowList | None = None,
-                 gate=None, unix_offset_s: float | None = None):
+                 gate=None, unix_offset_s: float | None = None, body_gate=None):
         self.person_id = person_id
         self.codec = MavCodec(254, signing_key=signing_key, unix_offset_s=unix_offset_s)
         self.allow = allow if allow is not None else SourceAllowList()
         self.gate = gate  # PlausibilityGate of the person's body, or None
+        self.body_gate = body_gate  # callable -> a PlausibilityGate for another body, or None
+        self._body_gates: dict = {}
+        self.bodies_gated = 0
         self.bodies: dict[int, DroneState] = {}
         self.max_bodies = max_bodies
         self.dropped = 0
@@ -59,18 +64,21 @@ class MocapCore:
             if bid not in self.bodies and len(self.bodies) >= self.max_bodies:
                 self.dropped += 1
                 continue
-            gated = bid == self.person_id and self.gate is not None
+            gate = self._gate(bid)
             # the sender's time feeds a simulated clock (SITL only); a gated body's only once
             # accepted, or while nothing is trusted yet (that starts the clock)
-            bootstrap = not gated or self.gate.trusted is None
+            bootstrap = gate is None or gate.trusted is None
             if bootstrap and self.time_sink is not None and m.time_usec > 0:
                 self.time_sink(m.time_usec * 1e-6)
             st = state_from_odometry(m, bid, now)
             if st is None:
                 self.dropped += 1
                 continue
-            if gated and not self.gate.offer(st):
-                self.gated += 1
+            if gate is not None and not gate.offer(st):
+                if bid == self.person_id:
+                    self.gated += 1
+                else:
+                    self.bodies_gated += 1
                 continue
             if not bootstrap and self.time_sink is not None and m.time_usec > 0:
                 self.time_sink(m.time_usec * 1e-6)
@@ -78,6 +86,16 @@ class MocapCore:
             self.updates += 1
             if self.on_update is not None:
                 self.on_update(bid, st, m)
+
+    def _gate(self, bid: int):
+        if bid == self.person_id:
+            return self.gate
+        if self.body_gate is None:
+            return None
+        g = self._body_gates.get(bid)
+        if g is None:  # bounded: only bodies that fit max_bodies get here
+            g = self._body_gates[bid] = self.body_gate()
+        return g
 
     def body(self, body_id: int) -> DroneState | None:
         return self.bodies.get(body_id)

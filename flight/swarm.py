@@ -17,7 +17,6 @@ stamped on arrival. Received ones wait in a bounded queue (:meth:`SwarmCore.drai
 
 from __future__ import annotations
 
-import asyncio
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from aircap.flight.mavwire import (
     odometry_from_state,
     state_from_odometry,
 )
+from aircap.flight.udpfeed import UdpFeed
 
 PM_NAME = "aircap_pm"
 _PM_KINDS = ("box", "marker")
@@ -188,21 +188,6 @@ class SwarmCore:
         return c.bad + c.rejected_signature + self.counters.dropped + self.counters.wrong_source
 
 
-class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, on_data):
-        self.on_data = on_data
-        self.handler_errors = 0
-
-    def datagram_received(self, data, addr):
-        try:
-            self.on_data(data, addr)
-        except Exception:  # noqa: BLE001 - a core bug must not kill the socket; counted
-            self.handler_errors += 1
-
-    def error_received(self, exc):  # ICMP port unreachable from a peer not yet up: ignore
-        pass
-
-
 class SwarmChannel:
     """UDP shell: binds ``bind``, sends to ``peers``; the clock gives receive times."""
 
@@ -216,26 +201,21 @@ class SwarmChannel:
         # directly (no encode / loopback / decode: 90 datagrams per second per pair saved).
         self.local_peers = list(local_peers or [])
         self.muted = False  # tests: a teammate that goes silent
-        self._transport = None
+        self.socket = UdpFeed(bind, core.receive, clock)
 
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
-        self._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Proto(lambda d, a: self.core.receive(d, self.clock.now(), a)),
-            local_addr=self.bind)
+        await self.socket.start()
 
     def send(self, own: DroneState, now: float) -> None:
         if self.muted:
             return
         for ch in self.local_peers:
             ch.core.ingest(own, now)
-        if self._transport is None or not self.peers:
+        if self.socket.sock is None or not self.peers:
             return
         data = self.core.encode(own, now)
         for p in self.peers:
-            try:
-                self._transport.sendto(data, p)
-            except OSError:
+            if not self.socket.sendto(data, p):
                 self.core.counters.send_errors += 1
 
     def teammates(self, now: float):
@@ -244,19 +224,15 @@ class SwarmChannel:
     def send_measurements(self, measurements, now: float) -> None:
         """Share person measurements with the peers of other processes (siblings in this
         process get them from the detector source directly)."""
-        if self.muted or self._transport is None or not self.peers:
+        if self.muted or self.socket.sock is None or not self.peers:
             return
         for m in measurements[-8:]:  # bounded: the newest few of one frame
             data = self.core.encode_measurement(m, now)
             if data is None:
                 continue
             for p in self.peers:
-                try:
-                    self._transport.sendto(data, p)
-                except OSError:
+                if not self.socket.sendto(data, p):
                     self.core.counters.send_errors += 1
 
     def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        self.socket.close()

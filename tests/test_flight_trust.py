@@ -185,6 +185,30 @@ def test_swarm_teammate_jump_is_gated_and_ages():
     assert b.counters.gated == 2
 
 
+def test_mocap_drone_pose_jump_is_gated_ages_and_does_not_move_the_clock():
+    lim = PlausibilityConfig()
+    core = MocapCore(0, gate=PlausibilityGate(lim.person_limits()),
+                     body_gate=lambda: PlausibilityGate(lim.teammate_limits()))
+    seen = []
+    core.time_sink = seen.append
+    for k in range(10):
+        t = 0.1 * k
+        for bid, pos in ((0, (t, 0.0, 0.0)), (1, (5.0 + t, 0.0, 6.0))):
+            msg = odometry_from_state(DroneState(t, bid, pos, (1.0, 0.0, 0.0)), int(t * 1e6))
+            core.receive(MavCodec(bid).pack(msg), t, SENDER)
+        # a forged pose of drone 1, 40 m away with a far-future time stamp
+        fake = odometry_from_state(DroneState(t, 1, (45.0, 0.0, 6.0)), 10**12)
+        core.receive(MavCodec(1).pack(fake), t + 0.05, SENDER)
+    assert core.bodies_gated == 10 and core.gated == 0
+    assert core.body(1).position_enu_m[0] == pytest.approx(5.9)  # the last plausible pose
+    assert max(seen) < 1.0  # the forged time stamp never reached the sim clock
+    assert core.updates == 20
+    # without body gates (plausibility off) the pose is taken as it comes
+    open_core = MocapCore(0)
+    open_core.receive(MavCodec(1).pack(fake), 0.0, SENDER)
+    assert open_core.body(1).position_enu_m[0] == 45.0
+
+
 def test_keepout_stays_around_the_last_trusted_estimate_during_a_spoof():
     """The drone is 4 m from the real person and flies at them. The spoofed estimate (30 m
     away) would let it: the gated one keeps the keep-out around the real person, grown by
