@@ -372,7 +372,9 @@ class FlightApp:
         try:
             return await asyncio.wait_for(coro, timeout_s)
         except TimeoutError:
-            raise LinkError(f"drone {dr.cfg.id}: {what} timed out after {timeout_s:g} s") from None
+            why = getattr(dr.link, "last_refusal", "")
+            raise LinkError(f"drone {dr.cfg.id}: {what} timed out after {timeout_s:g} s"
+                            + (f" (last: {why})" if why else "")) from None
         except LinkError:
             raise
         except Exception as e:  # noqa: BLE001 - vendor libraries raise their own types

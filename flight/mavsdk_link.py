@@ -93,8 +93,32 @@ class GeodeticToEnu:
 
 
 # ArduPilot modes (as MAVSDK names them) in which MAVSDK's arm() switches to its Hold first:
-# see MavsdkLink._ardupilot_arm_in_guided.
+# see MavsdkLink._ardupilot_arm_in_guided (which reaches GUIDED from any of them).
 _APM_ARM_VIA_GUIDED = ("LAND", "RETURN_TO_LAUNCH", "MISSION", "HOLD")
+
+
+def geofence_data(fence, origin_lla):
+    """aircap's fence (ENU metres about ``origin_lla``) as MAVSDK's GeofenceData: every
+    inclusion and exclusion polygon and circle (MAVLink fence items 5001-5004, which PX4 and
+    ArduPilot both take), or None when the fence has no zone. The altitude band is not a
+    MAVLink fence item: PX4 takes it as GF_MAX_HGT, ArduPilot as FENCE_ALT_MAX (left to the
+    operator's parameters; aircap's own filter holds it)."""
+    from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point, Polygon
+
+    def point(x, y):
+        lat, lon, _ = pymap3d.enu2geodetic(x, y, 0.0, *origin_lla)
+        return Point(float(lat), float(lon))
+
+    polys = [Polygon([point(x, y) for x, y in poly], kind)
+             for poly, kind in ([(p, FenceType.INCLUSION) for p in fence.inclusion_polygons]
+                                + [(p, FenceType.EXCLUSION) for p in fence.exclusion_polygons])]
+    circles = [Circle(point(cx, cy), float(r), kind)
+               for (cx, cy, r), kind in ([(c, FenceType.INCLUSION) for c in fence.inclusion_circles]
+                                         + [(c, FenceType.EXCLUSION)
+                                            for c in fence.exclusion_circles])]
+    if not polys and not circles:
+        return None
+    return GeofenceData(polygons=polys, circles=circles)
 
 
 class MavsdkLink(VehicleLink):
@@ -106,6 +130,9 @@ class MavsdkLink(VehicleLink):
         super().__init__(d.id)
         self.kind = d.vehicle
         self.url = d.url
+        self.last_refusal = ""  # the autopilot's last refusal of a command (arm), for the report
+        self.arm_refusals = 0
+        self.arm_retry_s = 1.0
         self.fl = fl
         self.clock = clock
         self.origin = fl.origin_lla
@@ -114,6 +141,7 @@ class MavsdkLink(VehicleLink):
         self._system = None
         self._tasks: list[asyncio.Task] = []
         self._pos = None  # (e, n, u)
+        self.position_unknown = 0  # position samples of 0, 0 (no fix yet), skipped
         self._vel = (0.0, 0.0, 0.0)
         self._att = (0.0, 0.0, 0.0)  # roll, pitch, yaw ENU/FLU
         self._heard = -math.inf
@@ -284,8 +312,15 @@ class MavsdkLink(VehicleLink):
 
     def _on_position(self, p) -> None:
         lat, lon, alt = p.latitude_deg, p.longitude_deg, p.absolute_altitude_m
-        if not all(math.isfinite(v) for v in (lat, lon, alt)):
+        if not all(math.isfinite(v) for v in (lat, lon, alt)) or abs(lat) > 90 \
+                or abs(lon) > 180:
             self.telemetry_drops += 1
+            return
+        if lat == 0.0 and lon == 0.0:
+            # GLOBAL_POSITION_INT before a fix: real ArduCopter sends 0, 0 until its EKF uses
+            # GPS (taken as a pose, the drone would be thousands of km off: the pre-flight
+            # fence check refused it). No position yet, not a bad message.
+            self.position_unknown += 1
             return
         self._pos = self._to_enu(lat, lon, alt)
         self._heard = self._pos_t = self.clock.now()
@@ -359,19 +394,10 @@ class MavsdkLink(VehicleLink):
 
     # ------------------------------------------------------------------ commands
     async def upload_fence(self, fence, origin_lla) -> bool:
-        from mavsdk.plugins.geofence import FenceType, GeofenceData, Point, Polygon
-
-        polys = []
-        for poly, kind in ([(p, FenceType.INCLUSION) for p in fence.inclusion_polygons]
-                           + [(p, FenceType.EXCLUSION) for p in fence.exclusion_polygons]):
-            pts = []
-            for x, y in poly:
-                lat, lon, _ = pymap3d.enu2geodetic(x, y, 0.0, *origin_lla)
-                pts.append(Point(float(lat), float(lon)))
-            polys.append(Polygon(pts, kind))
-        if not polys:
+        data = geofence_data(fence, origin_lla)
+        if data is None:
             return False
-        await self.geofence.upload_geofence(GeofenceData(polygons=polys, circles=[]))
+        await self.geofence.upload_geofence(data)
         if self.kind == "ardupilot":
             # ArduPilot stores an uploaded fence but enforces it only with FENCE_ENABLE = 1
             # (default 0, libraries/AC_Fence/AC_Fence.cpp); its breach action is FENCE_ACTION
@@ -383,28 +409,40 @@ class MavsdkLink(VehicleLink):
         return True
 
     async def arm(self) -> None:
-        # ArduPilot refuses to arm until its EKF uses GPS (35-40 s after boot): retry; the
-        # app bounds the whole call with its timeout.
+        # Both autopilots refuse to arm for a while after boot: PX4 1.14 answers
+        # TEMPORARILY_REJECTED for ~7.5 s (estimator and GPS settling), ArduPilot refuses until
+        # its EKF uses GPS (35-40 s). Retried each second; the app bounds the whole call with
+        # arm_timeout_s and reports the last refusal (``last_refusal``) when it runs out.
         while True:
             if self.kind == "ardupilot":
                 self._poll_status()  # the vehicle's mode, fresh
-            if self.kind == "ardupilot" and self.vehicle_mode in _APM_ARM_VIA_GUIDED:
+            # ArduPilot arms in GUIDED, never in the mode it boots in: real ArduCopter lets
+            # STABILIZE arm ~21 s after boot, before its EKF has a position, and then refuses
+            # the GUIDED take-off (issue 16). GUIDED cannot arm without a position, so the
+            # retries wait for it.
+            if self.kind == "ardupilot":
                 try:
                     await self._ardupilot_arm_in_guided()
                     return
                 except Exception as e:  # noqa: BLE001 - EKF not ready yet, etc.: retried
-                    _log.info("drone %d: arm in GUIDED refused (%r): retrying", self.drone_id, e)
+                    self._arm_refused(f"arm in GUIDED refused: {e}")
             else:
                 try:
                     await self.action.arm()
                     return
-                except Exception:  # noqa: BLE001 - ActionError(result=COMMAND_DENIED ...)
-                    if self.kind != "ardupilot":
-                        raise
-            await asyncio.sleep(1.0)
+                except Exception as e:  # noqa: BLE001 - ActionError(COMMAND_DENIED, BUSY...)
+                    self._arm_refused(f"arm refused: {e}")
+            await asyncio.sleep(self.arm_retry_s)
+
+    def _arm_refused(self, why: str) -> None:
+        if why != self.last_refusal:  # each new reason once, not one line a second
+            _log.info("drone %d: %s: retrying", self.drone_id, why)
+        self.last_refusal = why
+        self.arm_refusals += 1
 
     async def _ardupilot_arm_in_guided(self) -> None:
-        """Arm an ArduCopter left in a mode that cannot arm (LAND after a landing, RTL...).
+        """Arm an ArduCopter in GUIDED, whatever mode it is in (STABILIZE after boot, which
+        would arm before the EKF has a position; LAND after a landing, RTL..., which cannot).
 
         MAVSDK 4.1's arm() would first switch it to MAVSDK's "Hold", which it sends to a
         copter as BRAKE (mode 17, seen on the wire); BRAKE cannot arm either
@@ -422,7 +460,7 @@ class MavsdkLink(VehicleLink):
             await self.offboard.start()
             for _ in range(30):  # MAVSDK's arm() reads the mode from the next HEARTBEAT
                 self._poll_status()
-                if self.vehicle_mode not in _APM_ARM_VIA_GUIDED:
+                if self.vehicle_mode == "OFFBOARD":  # GUIDED, as MAVSDK names it
                     break
                 await asyncio.sleep(0.1)
             await self.action.arm()

@@ -27,10 +27,15 @@ What a client sees
   the pre-arm checks pass), which MAVSDK reads as ``is_armable``; EKF_STATUS_REPORT
   (ardupilotmega dialect), which MAVSDK 4.1's ``set_rate_health`` also asks for, reports
   absolute position only once the EKF uses GPS.
-- Arming (MAV_CMD_COMPONENT_ARM_DISARM) is refused until the EKF uses GPS,
-  ``ekf_gps_delay_s`` after boot (35 s by default: what ArduCopter 4.7 SITL took against
-  MAVSDK 4.1, see shared/reference/flight-protocols.md; short in tests), and in modes that do
-  not allow arming (RTL, LAND, AUTO, BRAKE...). Disarm in the air is refused unless forced
+- Arming (MAV_CMD_COMPONENT_ARM_DISARM), as real ArduCopter 4.7: refused in every mode until
+  the EKF's attitude has settled (``ekf_attitude_delay_s``, 0.6 of the GPS delay by default:
+  real ArduCopter armed STABILIZE ~21 s after boot); in a mode that needs a position, or with
+  the fence enabled, until the EKF uses GPS, ``ekf_gps_delay_s`` after boot (35 s by default:
+  what ArduCopter 4.7 SITL took against MAVSDK 4.1, see shared/reference/flight-protocols.md;
+  short in tests), "PreArm: Need Position Estimate"; and in modes that do not allow arming
+  (RTL, LAND, AUTO, BRAKE...). A disarmed vehicle may switch to any mode
+  (``Copter::set_mode``: ``ignore_checks = !motors->armed()``); armed, a mode that needs a
+  position is refused without one ("requires position"). Disarm in the air is refused unless forced
   (21196). Landing disarms after the land detector's 1 s in LAND / RTL, after DISARM_DELAY
   (10 s) in other modes, and an armed vehicle that never takes off disarms after DISARM_DELAY.
 - MAV_CMD_NAV_TAKEOFF: param7 = altitude above home (m); only armed, landed and in GUIDED
@@ -219,11 +224,20 @@ class ArduCopterConfig(Px4Config):
 
     params: overrides of :data:`COPTER_PARAMS` defaults, e.g. (("FENCE_ENABLE", 1),).
     stream_rates_hz: streams on from boot, as if a ground station had requested them.
-    ekf_gps_delay_s: seconds after boot before the EKF uses GPS (arming and position modes
-    are refused until then).
+    ekf_gps_delay_s: seconds after boot before the EKF uses GPS (arming in a position mode
+    or with the fence enabled, and position modes when armed, are refused until then).
+    ekf_attitude_delay_s: seconds after boot before any mode can arm (None: 0.6 x
+    ekf_gps_delay_s, as real ArduCopter 4.7 SITL: ~21 s of ~35 s).
     """
 
     ekf_gps_delay_s: float = 35.0
+    ekf_attitude_delay_s: float | None = None
+
+    @property
+    def attitude_delay_s(self) -> float:
+        if self.ekf_attitude_delay_s is None:
+            return 0.6 * self.ekf_gps_delay_s
+        return self.ekf_attitude_delay_s
 
     def _param_table(self) -> dict:
         return _COPTER_PARAM_BY_NAME
@@ -232,6 +246,11 @@ class ArduCopterConfig(Px4Config):
         super().__post_init__()
         if not (math.isfinite(self.ekf_gps_delay_s) and 0.0 <= self.ekf_gps_delay_s <= 600.0):
             raise ValueError("ArduCopterConfig.ekf_gps_delay_s must be in [0, 600] s")
+        a = self.ekf_attitude_delay_s
+        if a is not None and not (isinstance(a, int | float) and math.isfinite(a)
+                                  and 0.0 <= a <= self.ekf_gps_delay_s):
+            raise ValueError("ArduCopterConfig.ekf_attitude_delay_s must be in "
+                             "[0, ekf_gps_delay_s] s")
 
 
 def copter_base_mode(mode: int, armed: bool) -> int:
@@ -289,8 +308,8 @@ class ArduCopterVehicle(Px4Vehicle):
                 why = "needs RC sticks (no RC in this SITL)"
         elif mode not in _INTERNAL:
             why = "not supported by this SITL"
-        elif mode in _NEEDS_POSITION and not self.ekf_uses_gps:
-            why = "requires position"
+        elif mode in _NEEDS_POSITION and not self.ekf_uses_gps and self.armed:
+            why = "requires position"  # disarmed, any mode is allowed (the arm checks it)
         if why:
             self._event(now, f"Mode change to {mode.name} failed: {why}", "warning")
             return _FAILED
@@ -374,7 +393,10 @@ class ArduCopterVehicle(Px4Vehicle):
         fails = []
         if self.terminated:
             fails.append("PreArm: flight terminated, reboot required")
-        if not self.ekf_uses_gps:
+        if self._t - self._boot_t < self.config.attitude_delay_s:
+            fails.append("PreArm: EKF attitude is bad")
+        if not self.ekf_uses_gps and (self.copter_mode in _NEEDS_POSITION
+                                      or self._fence_enabled()):
             fails.append("PreArm: Need Position Estimate")
         if self.copter_mode not in _ARMABLE:
             fails.append("Arm: Mode not armable")

@@ -46,3 +46,4 @@ def test_the_rule_sees_bare_typed_and_ellipsis_handlers(tmp_path):
     (pkg / "sub").mkdir()
     (pkg / "sub" / "b.py").write_text("try:\n    y = 1\nexcept Exception:  # why\n    pass\n")
     assert silent_handlers(pkg) == ["flight/a.py:3", "flight/a.py:7", "flight/sub/b.py:3"]
+

@@ -115,6 +115,13 @@ def test_px4_sitl_takeoff_track_land(tmp_path):
     assert {"fence_uploaded", "arm", "takeoff", "tracking", "land", "landed"} <= set(k)
     v = world.px4[0]
     assert not v.armed and v.stats.get("rx.MISSION_ITEM_INT", 0) > 0  # fence reached PX4
+    # every zone of docs/examples/fence.toml, the exclusion circle (the tree) included
+    polys = [z for z in v.fence if z.polygon_en_m]
+    circles = [z for z in v.fence if not z.polygon_en_m]
+    assert len(polys) == 2 and [z.inclusion for z in polys] == [True, False]
+    (tree,) = circles
+    assert not tree.inclusion and tree.radius_m == pytest.approx(4.0)
+    assert tree.center_en_m == pytest.approx((12.0, 10.0), abs=0.05)
     assert world.t > wall  # faster than real time
 
 

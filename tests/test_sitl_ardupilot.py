@@ -115,9 +115,17 @@ def test_base_mode_guided_flag_follows_arducopter():
 def test_mode_changes_by_number_and_position_modes_wait_for_the_ekf():
     gcs = ScriptedGcs(make_copter())
     gcs.run(0.5)
-    assert gcs.set_mode(CopterMode.GUIDED) == FAILED  # "requires position": EKF not ready
+    # disarmed, real ArduCopter switches to any mode (the arming checks then refuse)
+    assert gcs.set_mode(CopterMode.GUIDED) == ACCEPTED
+    assert gcs.arm() == FAILED and "PreArm: EKF attitude is bad" in texts(gcs)
+    gcs.run(0.8)  # past the attitude delay (0.6 x the GPS delay), before GPS
+    assert gcs.arm() == FAILED and "PreArm: Need Position Estimate" in texts(gcs)
+    assert gcs.set_mode(CopterMode.STABILIZE) == ACCEPTED
+    assert gcs.arm() == ACCEPTED  # STABILIZE arms without a position, as the real one does
+    assert gcs.set_mode(CopterMode.GUIDED) == FAILED  # armed: "requires position"
     assert any("requires position" in t for t in texts(gcs))
     assert gcs.set_mode(CopterMode.ALT_HOLD) == ACCEPTED  # a pilot mode, on the ground
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED and not gcs.v.armed
     gcs.run(EKF_S)
     for mode in (CopterMode.GUIDED, CopterMode.LOITER, CopterMode.BRAKE, CopterMode.LAND):
         assert gcs.set_mode(mode) == ACCEPTED
@@ -142,6 +150,8 @@ def test_arming_refused_until_the_ekf_uses_gps_then_accepted():
     assert not gcs.last("SYS_STATUS").onboard_control_sensors_health & prearm
     ekf = ekf_reports(gcs)
     assert ekf and not ekf[-1].flags & 16 and ekf[-1].flags & 128  # no absolute position
+    assert gcs.set_mode(CopterMode.GUIDED) == ACCEPTED  # a position mode: needs the EKF
+    gcs.run(0.8)
     assert gcs.arm() == FAILED  # ArduPilot answers a refused arm with FAILED
     assert "PreArm: Need Position Estimate" in texts(gcs)
     assert not gcs.v.armed
@@ -454,8 +464,11 @@ def test_app_flies_the_arducopter_like_vehicle_through_mavsdk(tmp_path):
     k = ev["kind"]
     assert {"fence_uploaded", "arm", "takeoff", "tracking", "land", "landed"} <= set(k)
     assert k.index("tracking") < k.index("land") < k.index("landed")
-    # the arm was refused while the EKF had no GPS, then accepted
-    assert any("Need Position Estimate" in t for _, t in v.events)
+    # the arm was refused while the EKF had no GPS (it arms in GUIDED, never in STABILIZE,
+    # which real ArduCopter arms without a position), then accepted
+    armed_at = min(t for t, x in v.events if x == "Arming motors")
+    assert armed_at >= 4.0  # the EKF's GPS delay in _app_world
+    assert any(x.startswith("PreArm:") for t, x in v.events if t < armed_at)
     # MAVSDK's offboard is GUIDED (mode 4) for ArduPilot; land() is MAV_CMD_NAV_LAND
     assert v.stats["set_mode.GUIDED"] >= 1 and v.stats.get("set_mode.LAND", 0) == 0
     # telemetry flowed only because the app asked for it
@@ -493,8 +506,11 @@ def test_app_arms_an_arducopter_left_in_land(tmp_path):
     ev = read_events(tmp_path / "d1.parquet").to_pydict()
     assert code == X.OK, list(zip(ev["kind"], ev["detail"], strict=True))
     assert {"arm", "takeoff", "tracking", "landed"} <= set(ev["kind"])
-    assert any("GUIDED failed: requires position" in t for _, t in v.events)  # retried
-    assert v.stats["set_mode.GUIDED"] >= 3  # refused, then accepted to arm, then the takeoff's
+    # GUIDED is taken while disarmed (as the real one does); the arm in it is refused until
+    # the EKF uses GPS, and retried
+    assert any("Need Position Estimate" in t or "EKF attitude" in t for _, t in v.events)
+    assert min(t for t, x in v.events if x == "Arming motors") >= 4.0
+    assert v.stats["set_mode.GUIDED"] >= 3  # each try, then the takeoff's
     assert v.stats["set_mode.BRAKE"] >= 1  # offboard stop = MAVSDK 4.1's Hold for a copter
     assert not any("Mode not armable" in t for _, t in v.events)
     assert v.stats["set_mode.RTL"] >= 1
