@@ -84,10 +84,10 @@ def _px4_copy(dst: Path) -> Path:
     return dst
 
 
-def _start(kind: str, work: Path) -> int:
+def _start(kind: str, work: Path, run_dir: str = "run") -> int:
     env = dict(os.environ)
     if kind == "px4":
-        root = _px4_copy(work / "px4")
+        root = work / "px4" if (work / "px4").exists() else _px4_copy(work / "px4")
         env["PX4_SIM_SPEED_FACTOR"] = "2"
         env["PX4_HOME_LAT"], env["PX4_HOME_LON"], env["PX4_HOME_ALT"] = map(str, HOME)
     else:
@@ -105,22 +105,21 @@ def _start(kind: str, work: Path) -> int:
              "--serial1", "udpclient:127.0.0.1:14560"],
             cwd=run, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         return proc.pid
-    r = subprocess.run(["bash", str(root / "start.sh"), str(work / "run")], env=env,
+    r = subprocess.run(["bash", str(root / "start.sh"), str(work / run_dir)], env=env,
                        capture_output=True, text=True, timeout=60)
     if r.returncode != 0:
         raise RuntimeError(f"{kind} start.sh failed: {r.stdout}{r.stderr}")
     return int(r.stdout.split()[-1])
 
 
-def _download_fence(url: str, timeout_s: float = 20.0) -> list[tuple]:
+def _download_fence(kind: str, timeout_s: float = 20.0) -> list[tuple]:
     """The fence items on the autopilot: (command, param1, lat, lon) by the mission protocol
     (MAV_MISSION_TYPE_FENCE), from a second MAVLink link (PX4's GCS port, ArduPilot's
     SERIAL1)."""
-    os.environ["MAVLINK20"] = "1"
     from pymavlink import mavutil
 
     fence = mavutil.mavlink.MAV_MISSION_TYPE_FENCE
-    c = mavutil.mavlink_connection(url, source_system=245, source_component=190)
+    c = _second_link(kind)
     try:
         end = time.monotonic() + timeout_s
         hb = c.wait_heartbeat(timeout=timeout_s)
@@ -170,68 +169,219 @@ def _expected_fence_items() -> list[tuple]:
     return out
 
 
-def _fly(kind: str, work: Path) -> dict:
-    """Inside the namespace: boot the autopilot, fly it at once, read its fence back.
-    (PX4 disarms itself after landing and stays up; ArduPilot too: both are read after.)"""
+def _fly_app(kind: str, work: Path, end: str = "land", fly_s: float = FLY_S,
+             say=None) -> dict:
+    """`aircap fly` (FlightApp in this process) on the autopilot already running here."""
     from aircap.flight.app import FlightApp
     from aircap.flight.clock import SimClock
     from aircap.flight.config import AppConfig, DroneConfig, FlightConfig
     from aircap.flight.flightlog import read_events, read_log
 
     work.mkdir(parents=True, exist_ok=True)
-    t_boot = time.monotonic()
-    pid = _start(kind, work)
+    t0 = time.monotonic()
     url = "udpin://127.0.0.1:14540" if kind == "px4" else "udpin://127.0.0.1:14550"
     out: dict = {"kind": kind}
+    fl = FlightConfig(policy=str(REPO / "policies/1.4.onnx"),
+                      fence=str(REPO / "docs/examples/fence.toml"), duration_s=fly_s,
+                      clock="sim", log_dir=str(work), altitude_m=6.0, origin_lla=HOME,
+                      end=end, connect_timeout_s=30.0, health_timeout_s=60.0,
+                      arm_timeout_s=90.0, takeoff_timeout_s=60.0, land_timeout_s=90.0)
+    cfg = AppConfig(drones=(DroneConfig(1, kind, url=url, log=str(work / "d1.parquet")),),
+                    flight=fl)
+    clock = SimClock()
+    person = WalkingPerson(clock)
+    said: list[str] = []
+    out["said"] = said
+
+    def heard(line: str) -> None:
+        said.append(line)
+        if say is not None:
+            say(line)
+
+    app = FlightApp(cfg, clock=clock, person_source=person, say=heard)
+    code = asyncio.run(asyncio.wait_for(app.run(), WALL_LIMIT_S - 40))
+    out.update(code=code, wall_s=time.monotonic() - t0)
+    out["arm_refusals"] = getattr(app.drones[0].link, "arm_refusals", None)
+    ev = read_events(work / "d1.parquet").to_pydict()
+    out["events"] = list(zip(ev["t_s"], ev["kind"], ev["detail"], strict=True))
+    t = read_log(work / "d1.parquet").to_pydict()
+    track = [i for i, ph in enumerate(t["phase"]) if ph == "track"]
+    d = sorted(math.hypot(t["pos_e_m"][i] - person.position(t["t_s"][i])[0],
+                          t["pos_n_m"][i] - person.position(t["t_s"][i])[1]) for i in track)
+    out["track_s"] = (t["t_s"][track[-1]] - t["t_s"][track[0]]) if track else 0.0
+    out["dist_median_m"] = d[len(d) // 2] if d else math.nan
+    out["dist_min_m"] = d[0] if d else math.nan
+    out["fence_distance_min_m"] = min(t["fence_distance_m"])
+    return out
+
+
+def _second_link(kind: str):
+    """A pymavlink link beside MAVSDK's (PX4's GCS port, ArduPilot's SERIAL1)."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    url = "udpin:127.0.0.1:14550" if kind == "px4" else "udpin:127.0.0.1:14560"
+    return mavutil.mavlink_connection(url, source_system=245, source_component=190)
+
+
+def _guarded(out: dict, fn) -> dict:
     try:
-        fl = FlightConfig(policy=str(REPO / "policies/1.4.onnx"),
-                          fence=str(REPO / "docs/examples/fence.toml"), duration_s=FLY_S,
-                          clock="sim", log_dir=str(work), altitude_m=6.0, origin_lla=HOME,
-                          connect_timeout_s=30.0, health_timeout_s=60.0, arm_timeout_s=90.0,
-                          takeoff_timeout_s=60.0, land_timeout_s=60.0)
-        cfg = AppConfig(drones=(DroneConfig(1, kind, url=url, log=str(work / "d1.parquet")),),
-                        flight=fl)
-        clock = SimClock()
-        person = WalkingPerson(clock)
-        said: list[str] = []
-        out["said"] = said
-        app = FlightApp(cfg, clock=clock, person_source=person, say=said.append)
-        code = asyncio.run(asyncio.wait_for(app.run(), WALL_LIMIT_S - 40))
-        out.update(code=code, wall_s=time.monotonic() - t_boot)
-        link = app.drones[0].link
-        out["arm_refusals"] = getattr(link, "arm_refusals", None)
-        ev = read_events(work / "d1.parquet").to_pydict()
-        out["events"] = list(zip(ev["t_s"], ev["kind"], ev["detail"], strict=True))
-        t = read_log(work / "d1.parquet").to_pydict()
-        track = [i for i, ph in enumerate(t["phase"]) if ph == "track"] if "phase" in t else \
-            list(range(len(t["t_s"])))
-        d = sorted(math.hypot(t["pos_e_m"][i] - person.position(t["t_s"][i])[0],
-                              t["pos_n_m"][i] - person.position(t["t_s"][i])[1]) for i in track)
-        out["ticks"] = len(t["t_s"])
-        out["track_ticks"] = len(track)
-        out["track_s"] = (t["t_s"][track[-1]] - t["t_s"][track[0]]) if track else 0.0
-        out["dist_median_m"] = d[len(d) // 2] if d else math.nan
-        out["dist_min_m"] = d[0] if d else math.nan
-        out["fence_distance_min_m"] = min(t["fence_distance_m"])
-        gcs = "udpin:127.0.0.1:14550" if kind == "px4" else "udpin:127.0.0.1:14560"
-        out["fence_items"] = _download_fence(gcs)
+        fn()
     except Exception as e:  # noqa: BLE001 - reported to the test with what was said
         import traceback
 
         out["error"] = repr(e)
         out["trace"] = traceback.format_exc()[-3000:]
-    finally:
-        os.kill(pid, 15)
-        out["autopilot_log"] = "".join(
-            (work / "run" / n).read_text(errors="replace")[-3000:]
-            for n in ("px4.log", "arducopter.log") if (work / "run" / n).exists())
     return out
 
 
-def _run_in_netns(kind: str, work: Path) -> subprocess.Popen:
+def _autopilot_log(work: Path) -> str:
+    return "".join((work / d / n).read_text(errors="replace")[-3000:]
+                   for d in ("run", "run2") for n in ("px4.log", "arducopter.log")
+                   if (work / d / n).exists())
+
+
+def _fly(kind: str, work: Path) -> dict:
+    """Inside the namespace: boot the autopilot, fly it at once, read its fence back."""
+    work.mkdir(parents=True, exist_ok=True)
+    t_boot = time.monotonic()
+    pid = _start(kind, work)
+    out: dict = {"kind": kind}
+
+    def go():
+        out.update(_fly_app(kind, work, "land", FLY_S))
+        out["wall_s"] = time.monotonic() - t_boot
+        out["fence_items"] = _download_fence(kind)
+
+    try:
+        _guarded(out, go)
+    finally:
+        os.kill(pid, 15)
+        out["autopilot_log"] = _autopilot_log(work)
+    return out
+
+
+def _observe(c, seconds: float, kind: str) -> list[dict]:
+    """Samples of the vehicle from the second link for ``seconds`` (wall): ENU position,
+    horizontal speed, armed, mode."""
+    import pymap3d
+    from pymavlink import mavutil
+
+    if kind == "ardupilot":  # ArduPilot streams only what a link asks for
+        for msg_id in (mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,):
+            c.mav.command_long_send(c.target_system, c.target_component,
+                                    mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
+                                    200_000, 0, 0, 0, 0, 0)
+    out, mode, armed = [], None, None
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = c.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT"], blocking=True, timeout=0.5)
+        if m is None:
+            continue
+        if m.get_type() == "HEARTBEAT":
+            if m.get_srcSystem() == c.target_system and m.type != 6:  # not a GCS
+                mode = m.custom_mode
+                armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            continue
+        if m.lat == 0 and m.lon == 0:
+            continue
+        e, n, _ = pymap3d.geodetic2enu(m.lat * 1e-7, m.lon * 1e-7, HOME[2], *HOME)
+        out.append({"t": time.monotonic(), "e": e, "n": n, "u": m.relative_alt * 1e-3,
+                     "speed": math.hypot(m.vx, m.vy) * 1e-2, "mode": mode, "armed": armed})
+    return out
+
+
+def _wait_gone(pid: int, timeout_s: float = 15.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(pid, 9)
+
+
+def _return_then_kill(kind: str, work: Path) -> dict:
+    """Inside the namespace: boot; fly 20 s and end with a return (RTL: home, land,
+    disarm); fly again and SIGKILL the app while it tracks: the autopilot's own offboard /
+    GUIDED-timeout behaviour must stop the drone inside the fence."""
+    import signal
+    import threading
+
+    work.mkdir(parents=True, exist_ok=True)
+    pid = _start(kind, work)
+    out: dict = {"kind": kind}
+
+    def go():
+        nonlocal pid
+        t0 = time.monotonic()
+        out["return"] = _fly_app(kind, work / "a", "return", 15.0)
+        if kind == "px4":
+            # PX4's SIH jitters on the ground after a landing ("Preflight Fail: horizontal
+            # velocity unstable") and may refuse to arm again for minutes: a fresh boot
+            os.kill(pid, 15)
+            _wait_gone(pid)
+            pid = _start(kind, work, "run2")
+        c = _second_link(kind)
+        try:
+            assert c.wait_heartbeat(timeout=20) is not None
+            child = subprocess.Popen(
+                [sys.executable, __file__, "fly-only", kind, str(work / "b")],
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+            lines: list[str] = []
+            reader = threading.Thread(target=lambda: lines.extend(child.stdout), daemon=True)
+            reader.start()
+            deadline = time.monotonic() + 90.0
+            while time.monotonic() < deadline and not any("] tracking" in ln for ln in lines):
+                if child.poll() is not None:
+                    break
+                c.recv_match(blocking=True, timeout=0.2)  # keep the link drained
+            tracking = any("] tracking" in ln for ln in lines)
+            before = _observe(c, 3.0, kind)  # a few seconds of tracking
+            out["speed_at_kill_m_s"] = before[-1]["speed"] if before else math.nan
+            child.send_signal(signal.SIGKILL)
+            child.wait(10)
+            out["killed_while_tracking"] = tracking
+            after = _observe(c, 15.0, kind)
+            tracked_mode = 6 << 16 if kind == "px4" else 4
+            out["mode_at_kill"] = before[-1]["mode"] if before else None
+            out["child_said"] = [ln.rstrip() for ln in lines[-15:]]
+            out["wall_s"] = time.monotonic() - t0
+            t_kill = after[0]["t"] if after else math.nan
+            # a summary: how far it went, how fast it was at the end, what it ended in
+            out["after_kill"] = {
+                "samples": len(after),
+                "travel_m": math.dist((after[0]["e"], after[0]["n"]),
+                                      (after[-1]["e"], after[-1]["n"])) if after else math.nan,
+                "max_abs_en_m": max(max(abs(a["e"]), abs(a["n"])) for a in after)
+                if after else math.nan,
+                # the first sample in another mode than the one it tracked in (PX4's
+                # OFFBOARD is custom main mode 6, ArduCopter's GUIDED mode 4)
+                "first_mode_change_s": next((a["t"] - t_kill for a in after
+                                             if a["mode"] is not None
+                                             and a["mode"] != tracked_mode), None),
+                "speed_end_m_s": max(a["speed"] for a in after[-10:]) if after else math.nan,
+                "u_end_m": after[-1]["u"] if after else math.nan,
+                "armed_end": after[-1]["armed"] if after else None,
+                "mode_start": after[0]["mode"] if after else None,
+                "mode_end": after[-1]["mode"] if after else None,
+            }
+        finally:
+            c.close()
+
+    try:
+        _guarded(out, go)
+    finally:
+        os.kill(pid, 15)
+        out["autopilot_log"] = _autopilot_log(work)
+    return out
+
+
+def _run_in_netns(mode: str, kind: str, work: Path) -> subprocess.Popen:
     return subprocess.Popen(
         ["unshare", "-rn", "sh", "-c",
-         f'ip link set lo up && exec "{sys.executable}" "{__file__}" fly {kind} "{work}"'],
+         f'ip link set lo up && exec "{sys.executable}" "{__file__}" {mode} {kind} "{work}"'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
 
 
@@ -245,7 +395,7 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
     why = _netns_ok()
     if why:
         pytest.skip(f"no private network namespace for the real autopilots: {why}")
-    procs = {k: _run_in_netns(k, tmp_path / k) for k in ("px4", "ardupilot")}
+    procs = {k: _run_in_netns("fly", k, tmp_path / k) for k in ("px4", "ardupilot")}
     results = {}
     for k, p in procs.items():
         try:
@@ -279,9 +429,64 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
            for k, r in results.items()})
 
 
-if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "fly":
+@pytest.mark.autopilot
+@pytest.mark.sitl
+def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
+    """On each real autopilot: a flight ending with ``end = "return"`` (the autopilot's RTL
+    brings it home and lands it, exit 0); then a flight whose `aircap fly` process is
+    SIGKILLed while it tracks (MAVSDK dies with it: no setpoint, no heartbeat). PX4 leaves
+    offboard within its COM_OF_LOSS_T and lands; ArduCopter flies the last velocity for
+    GUID_TIMEOUT (3 s) and then holds in GUIDED (copter.parm's FS_GCS_ENABLE = 0: no GCS
+    failsafe). Neither leaves the fence."""
+    missing = [str(p) for p in (PX4_DIR / "bin" / "px4", APM_DIR / "arducopter")
+               if not p.exists()]
+    if missing:
+        pytest.skip(f"real autopilot SITL not found: {missing} (set AIRCAP_AUTOPILOTS)")
+    why = _netns_ok()
+    if why:
+        pytest.skip(f"no private network namespace for the real autopilots: {why}")
+    procs = {k: _run_in_netns("kill", k, tmp_path / k) for k in ("px4", "ardupilot")}
+    results = {}
+    for k, p in procs.items():
+        try:
+            text, _ = p.communicate(timeout=WALL_LIMIT_S)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            text, _ = p.communicate()
+        lines = [ln for ln in text.splitlines() if ln.startswith("RESULT ")]
+        assert lines, f"{k}: no result\n{text[-6000:]}"
+        results[k] = json.loads(lines[-1][7:])
+    for k, r in results.items():
+        assert r.get("error") is None, (k, r.get("error"), r.get("trace"),
+                                        r.get("child_said"))
+        ret = r["return"]
+        assert ret["code"] == 0, (k, ret["said"])
+        kinds = [e[1] for e in ret["events"]]
+        assert "tracking" in kinds and "return" in kinds, (k, kinds)
+        assert r["killed_while_tracking"], (k, r["child_said"])
+        assert r["mode_at_kill"] == (6 << 16 if k == "px4" else 4), r  # offboard / GUIDED
+        a = r["after_kill"]
+        assert a["samples"] > 20, (k, a)
+        assert a["max_abs_en_m"] < 30.0, (k, a)  # inside the fence's field
+        assert a["speed_end_m_s"] < 0.8, (k, a)  # it stopped
+        if k == "px4":
+            assert a["first_mode_change_s"] is not None and a["first_mode_change_s"] < 3.0, a
+            assert a["armed_end"] is False and a["u_end_m"] < 0.5, a  # landed, disarmed
+        else:  # GUIDED all along: it never changed mode
+            assert a["first_mode_change_s"] is None, a
+            assert a["armed_end"] is True and a["mode_end"] == 4 and a["u_end_m"] > 4.0, a
+    print({k: {"wall_s": r["wall_s"], "speed_at_kill_m_s": r["speed_at_kill_m_s"],
+               **r["after_kill"]} for k, r in results.items()})
+
+
+if __name__ == "__main__" and len(sys.argv) == 4:
+    mode, kind_, work_ = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+    if mode == "fly-only":  # a child of _return_then_kill: it prints what the app says
+        _fly_app(kind_, work_, "land", 600.0, say=lambda s: print(s, flush=True))
+        sys.exit(0)
+    run_ = {"fly": _fly, "kill": _return_then_kill}[mode]
     try:
-        res = _fly(sys.argv[2], Path(sys.argv[3]))
+        res = run_(kind_, work_)
     except Exception as e:  # noqa: BLE001 - reported to the test as the result
         import traceback
 
