@@ -110,7 +110,9 @@ def _flush(world, eps) -> None:
 
 def add_arguments(p) -> None:
     p.add_argument("--vehicles", type=int, default=None,
-                   help="number of PX4-like MAVLink vehicles (default 1, or the scenario's)")
+                   help="number of PX4-like MAVLink vehicles (default 1, or the scenario's); "
+                        "--vehicles 0 serves the person and its feeds alone, to pair with a "
+                        "real autopilot's SITL")
     p.add_argument("--tello", type=int, default=None,
                    help="number of Tello-like vehicles on 127.0.0.2, 127.0.0.3, ... (default 0)")
     p.add_argument("--scenario", default=None, help="scenario TOML (vehicles, fence, faults)")
@@ -158,8 +160,9 @@ def build_world_config(args):
                                                                      args.tello or 0))
     else:
         n, m = (1 if args.vehicles is None else args.vehicles), (args.tello or 0)
-        if n < 0 or m < 0 or n + m == 0:
-            raise ValueError("--vehicles/--tello: need at least one vehicle")
+        if n < 0 or m < 0:
+            raise ValueError("--vehicles/--tello: counts must be >= 0 (0 and 0: the person "
+                             "and its feeds alone)")
         if n > 32 or m > 32:
             raise ValueError("--vehicles/--tello: at most 32 of each")
         cfg = WorldConfig(vehicles=default_vehicles(n, m))
@@ -218,7 +221,9 @@ def run(args) -> int:
         return 2
     world = SitlWorld(cfg)
     flavour = "ArduCopter-like" if cfg.autopilot == "ardupilot" else "PX4-like"
-    print(f"aircap sitl: {len(world.px4)} {flavour}, {len(world.tellos)} Tello-like vehicle(s); "
+    what = (f"{len(world.px4)} {flavour}, {len(world.tellos)} Tello-like vehicle(s)"
+            if cfg.vehicles else "the person and its feeds alone (no vehicle)")
+    print(f"aircap sitl: {what}; "
           f"speed {args.speed:g}x; duration {'unbounded' if duration is None else duration}")
     for line in world.describe_endpoints():
         print("  " + line)

@@ -128,9 +128,11 @@ class WorldConfig:
     ekf_gps_delay_s: float = 35.0
 
     def __post_init__(self):
-        if not (isinstance(self.vehicles, tuple) and self.vehicles
+        # An empty tuple is the person alone (its FOLLOW_TARGET and mocap feeds), to pair with
+        # a real autopilot's SITL.
+        if not (isinstance(self.vehicles, tuple)
                 and all(isinstance(v, VehicleSpec) for v in self.vehicles)):
-            raise ValueError("WorldConfig.vehicles must be a non-empty tuple of VehicleSpec")
+            raise ValueError("WorldConfig.vehicles must be a tuple of VehicleSpec")
         if len(self.vehicles) > 64:
             raise ValueError("WorldConfig.vehicles: at most 64 vehicles")
         if self.dynamics not in DYNAMICS:

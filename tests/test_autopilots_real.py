@@ -67,20 +67,10 @@ def _netns_ok() -> str:
 
 
 def _px4_copy(dst: Path) -> Path:
-    """A runnable copy of the PX4 folder: its ``bin/px4-*`` module links may arrive as small
-    text files holding the link target ("px4") where the folder was copied without links;
-    they are made symlinks again (PX4's startup script runs the modules through them)."""
-    shutil.copytree(PX4_DIR, dst, symlinks=True)
-    for f in (dst / "bin").glob("px4-*"):
-        if f.is_symlink() or f.suffix == ".sh":
-            continue
-        if f.stat().st_size < 64 and f.read_text(errors="replace").strip() == "px4":
-            f.chmod(0o644)
-            f.unlink()
-            f.symlink_to("px4")
-    for p in dst.rglob("*"):  # the copy of a read-only tree must be writable to clean up
-        if not p.is_symlink():
-            p.chmod(p.stat().st_mode | 0o200)
+    """A runnable copy of the PX4 folder (scripts/px4-sitl-copy.sh: its ``bin/px4-*`` module
+    links may arrive as small text files holding "px4"; they are made links again)."""
+    subprocess.run(["bash", str(REPO / "scripts/px4-sitl-copy.sh"), str(PX4_DIR), str(dst)],
+                   check=True, capture_output=True, timeout=60)
     return dst
 
 
