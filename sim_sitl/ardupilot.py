@@ -26,7 +26,8 @@ What a client sees
   core emits). Health bits in SYS_STATUS include MAV_SYS_STATUS_PREARM_CHECK (healthy once
   the pre-arm checks pass), which MAVSDK reads as ``is_armable``; EKF_STATUS_REPORT
   (ardupilotmega dialect), which MAVSDK 4.1's ``set_rate_health`` also asks for, reports
-  absolute position only once the EKF uses GPS.
+  absolute position only once the EKF uses GPS. HOME_POSITION only once there is a home
+  (half the GPS delay after boot; real ArduCopter 4.7: 18-20 s), or at arming.
 - Arming (MAV_CMD_COMPONENT_ARM_DISARM), as real ArduCopter 4.7: refused in every mode until
   the EKF's attitude has settled (``ekf_attitude_delay_s``, 0.6 of the GPS delay by default:
   real ArduCopter armed STABILIZE ~21 s after boot); in a mode that needs a position, or with
@@ -651,6 +652,13 @@ class ArduCopterVehicle(Px4Vehicle):
         self.mav.autopilot_version_send(
             caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5740, 0xA90000 + self.system_id
         )
+
+    def _tx_home_position(self, now, d):
+        # Real ArduCopter 4.7 SITL sends HOME_POSITION only once it has a home: 18-20 s after
+        # boot against ~35 s to GPS (here half the GPS delay), or at arming.
+        if not self.armed and self._t - self._boot_t < 0.5 * self.config.ekf_gps_delay_s:
+            return
+        super()._tx_home_position(now, d)
 
     def _tx_ekf_status_report(self, now, d):
         good = self.ekf_uses_gps

@@ -276,6 +276,9 @@ def parse_scenario(data: dict, src: str = "<scenario>", base_dir: Path | None = 
             kw["ardupilot_params"] = _ardupilot_fence_params(src, params)
         else:
             kw["px4_params"] = params
+    if autopilot == "ardupilot" and "mav_client_base_port" not in kw:
+        # as `--autopilot ardupilot`: ArduPilot SITL's UDP output port, 14550 + i
+        kw["mav_client_base_port"] = 14550
     try:
         world = WorldConfig(**kw)
     except ValueError as e:

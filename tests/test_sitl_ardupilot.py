@@ -532,7 +532,9 @@ def test_world_scenario_and_command_select_the_arducopter_flavour(tmp_path):
         "[fence]\npolygon_enu_m = [[-30, -30], [30, -30], [30, 30], [-30, 30]]\n"
         'action = "land"\nmax_alt_m = 25.0\n'
     )
-    world = SitlWorld(load_scenario(sc).world)
+    wc = load_scenario(sc).world
+    assert wc.mav_client_base_port == 14550  # as --autopilot ardupilot (ArduPilot's port)
+    world = SitlWorld(wc)
     v = world.px4[0]
     assert isinstance(v, ArduCopterVehicle) and len(v.fence) == 1
     assert v.params["FENCE_ENABLE"] == 1 and v.params["FENCE_ACTION"] == 2
@@ -633,3 +635,15 @@ def test_random_valid_messages_never_crash_the_copter_core():
         assert v.stats["rx." + kind] >= 350, kind
     assert v.drops["bad_param"] + v.drops["unknown_param"] > 50
     assert v.drops["not_guided"] + v.drops["unsupported_frame"] + v.drops["non_finite"] > 50
+
+
+def test_home_position_only_once_there_is_a_home():
+    """Real ArduCopter 4.7 sends HOME_POSITION 18-20 s after boot (GPS at ~35 s), not at
+    once as PX4 does: the emulation waits half the EKF's GPS delay."""
+    gcs = ScriptedGcs(make_copter())
+    assert gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HOME_POSITION,
+                       100_000) == ACCEPTED
+    gcs.run(0.4 * EKF_S)
+    assert gcs.last("HOME_POSITION") is None
+    gcs.run(0.2 * EKF_S)
+    assert gcs.last("HOME_POSITION") is not None

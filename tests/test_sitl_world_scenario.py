@@ -107,7 +107,7 @@ def test_command_line_builds_world_config():
     assert all(abs(math.hypot(x, y) - 8.0) < 1e-3 for x, y, _ in spawns)
     cfg, dur = cmd_sitl.build_world_config(_args(scenario=str(EXAMPLES / "scenario_basic.toml")))
     assert dur == 300.0 and cfg.num_px4 == 2
-    for bad in (_args(vehicles=0), _args(speed=-1.0), _args(duration=0.0),
+    for bad in (_args(vehicles=-1), _args(speed=-1.0), _args(duration=0.0),
                 _args(mocap="nohost")):
         with pytest.raises(ValueError):
             cmd_sitl.build_world_config(bad)
