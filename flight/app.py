@@ -421,15 +421,27 @@ class FlightApp:
         await self._call(dr, "arm", dr.link.arm(), fl.arm_timeout_s)
         dr.phase = "takeoff"
         self._event(dr, "takeoff", f"to {fl.altitude_m:g} m")
+        # The climb is measured from where it stood: the autopilot takes off to altitude_m
+        # above its home, set at arming from its own altitude estimate, which need not be the
+        # origin's (real PX4's drifts by tenths of a metre in the first seconds after boot;
+        # a field is rarely at the declared origin's altitude).
+        s0 = dr.link.state()
+        z0 = s0.position_enu_m[2] if s0 is not None and math.isfinite(s0.position_enu_m[2]) \
+            else 0.0
+        z0 = min(max(z0, -5.0), 5.0)  # a ground estimate beyond +-5 m is not trusted for this
         await self._call(dr, "takeoff", dr.link.takeoff(fl.altitude_m), fl.command_timeout_s)
 
         def high_enough():
             s = dr.link.state()
-            return s is not None and s.position_enu_m[2] >= 0.9 * fl.altitude_m
+            return s is not None and s.position_enu_m[2] - z0 >= 0.9 * fl.altitude_m
 
         if not await self._wait(high_enough, fl.takeoff_timeout_s):
+            s = dr.link.state()
+            last = "no pose" if s is None else \
+                f"last z {s.position_enu_m[2]:.2f} m at t {s.t_s:.1f} s, now {self.clock.now():.1f} s"
             raise LinkError(f"drone {dr.cfg.id}: did not reach {0.9 * fl.altitude_m:.1f} m "
-                            f"within {fl.takeoff_timeout_s:g} s")
+                            f"above its take-off point (z {z0:.2f} m) within "
+                            f"{fl.takeoff_timeout_s:g} s ({last})")
         dr.link.set_command(VelocityCommand(self.clock.now(), (0.0, 0.0, 0.0), 0.0))
         await self._call(dr, "start offboard", dr.link.start_offboard(), fl.command_timeout_s)
         dr.phase = "track"

@@ -4,20 +4,12 @@
 # PX4's startup script runs its modules through bin/px4-<module> links to bin/px4. Where the
 # folder was copied without links those arrive as small text files holding "px4", and the
 # start fails ("px4-param: Permission denied"): this copies SRC to DST and makes them links
-# again. Then: bash DST/start.sh WORKDIR [INSTANCE].
+# again (aircap.sim_sitl.autopilots.runnable_px4_copy). Then: bash DST/start.sh WORKDIR.
 set -euo pipefail
-src=${1:?usage: px4-sitl-copy.sh SRC DST}
-dst=${2:?usage: px4-sitl-copy.sh SRC DST}
-[ -x "$src/bin/px4" ] || { echo "no PX4 SITL at $src (bin/px4 missing)" >&2; exit 1; }
-mkdir -p "$dst"
-cp -a "$src/." "$dst/"
-chmod -R u+w "$dst"
-n=0
-for f in "$dst"/bin/px4-*; do
-  [ -L "$f" ] && continue
-  case "$f" in *.sh) continue ;; esac
-  if [ "$(stat -c %s "$f")" -lt 64 ] && [ "$(tr -d '[:space:]' < "$f")" = "px4" ]; then
-    rm -f "$f"; ln -s px4 "$f"; n=$((n + 1))
-  fi
-done
-echo "$dst: $n module links restored"
+cd "$(dirname "$0")/.."
+src=$(cd "${1:?usage: px4-sitl-copy.sh SRC DST}" && pwd)
+mkdir -p "${2:?usage: px4-sitl-copy.sh SRC DST}"
+dst=$(cd "$2" && pwd)
+py=python3
+[ -x .venv/bin/python ] && py=.venv/bin/python
+exec "$py" -m aircap.sim_sitl.autopilots copy "$src" "$dst"

@@ -21,7 +21,9 @@ Before timing, each vehicle is armed and sent a takeoff over MAVLink (COMMAND_LO
 ``world.deliver``) and flown up, so the controller and JSBSim run airborne (a vehicle
 resting on the ground is parked and costs almost nothing). JSON:
 ``{"results": [{"vehicles": N, "dynamics": D, "realtime_factor": X, ...}]}`` where
-``realtime_factor`` is simulated seconds per wall second; the extra fields give simulated
+``realtime_factor`` is simulated seconds per wall second; ``real_autopilots`` holds the
+real PX4 SIH's and ArduCopter's (one vehicle each, their own physics, asked for
+``--real-speed``, each in a private network namespace), measured in the same run; the extra fields give simulated
 seconds per CPU second of this process (``realtime_factor_cpu``: the figure to compare on a
 shared, loaded machine), where the CPU time goes (``time_shares``: physics models, PX4
 cores' ``poll()`` = telemetry encoding, the rest = PX4 state machines, world, feeds,
@@ -175,6 +177,11 @@ def add_arguments(p) -> None:
                    help="timed stretches per case; the fastest is reported (default 3)")
     p.add_argument("--no-split", action="store_true",
                    help="skip the instrumented pass and the no-telemetry pass")
+    p.add_argument("--no-real", action="store_true",
+                   help="skip the real autopilots' lines (PX4 1.14 SIH, ArduCopter 4.7 from "
+                        "$AIRCAP_AUTOPILOTS or ../shared/autopilots, when found)")
+    p.add_argument("--real-speed", type=float, default=20.0,
+                   help="speed-up asked of the real autopilots (default 20)")
     p.add_argument("--cases", default="",
                    help="comma list like 1:jsbsim,2:kinematic,2:kinematic:campaign "
                         "(default: the five standard)")
@@ -208,9 +215,32 @@ def run(args) -> int:
                       f"{sh['px4_poll']:.0%}, rest {sh['rest']:.0%}; without telemetry "
                       f"{r['realtime_factor_no_telemetry']:.1f}x "
                       f"({r['realtime_factor_no_telemetry_cpu']:.1f}x per CPU second)", flush=True)
+    real = [] if args.no_real else real_autopilots(args.real_speed, args.sim_seconds)
+    if not args.json:
+        for r in real:
+            if "error" in r:
+                print(f"real {r['kind']:9s}: not measured ({r['error']})", flush=True)
+            else:
+                print(f"real {r['kind']:9s}: {r['realtime_factor']:8.1f}x real time (asked "
+                      f"{r['speed_asked']:g}x; {r['sim_s']:g} sim s in {r['wall_s']:g} s wall, "
+                      f"{r['cpu_s']} CPU s, 1 vehicle, its own physics)", flush=True)
     if args.json:
-        print(json.dumps({"results": results}))
+        print(json.dumps({"results": results, "real_autopilots": real}))
     return 0
+
+
+def real_autopilots(speed: float, seconds: float) -> list[dict]:
+    """The real PX4 SIH's and ArduCopter's real-time factor at ``speed`` (each in its own
+    network namespace), beside the emulation's; one dict per autopilot found, with
+    ``error`` where it could not be measured."""
+    from .autopilots import APM_NAME, PX4_NAME, autopilots_dir, rtf_in_netns
+
+    base = autopilots_dir()
+    out = []
+    for kind, name, exe in (("px4", PX4_NAME, "bin/px4"), ("ardupilot", APM_NAME, "arducopter")):
+        if (base / name / exe).exists():
+            out.append(rtf_in_netns(kind, speed, seconds))
+    return out
 
 
 def _case(text: str) -> tuple[int, str, str]:

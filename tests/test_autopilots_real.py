@@ -8,8 +8,12 @@ exclusion circle included.
 
 Each flight runs inside its own network namespace (``unshare -rn``: a private loopback, so
 no port clashes with the rest of the suite), as this file run as a script; the two run side
-by side. Speed-ups: PX4_SIM_SPEED_FACTOR=2 (lockstep), AP_SPEEDUP=3; the app's clock follows
-the vehicle's time stamps (clock = "sim"), so 60 s is simulated time.
+one after the other: run side by side with ArduCopter, PX4's SIH lost its simulated sensors
+after take-off in about half the runs ("No valid data from Baro 0", blind land), at 2x and
+at 1x alike; alone it flew every time. Speed-ups: PX4_SIM_SPEED_FACTOR=2, AP_SPEEDUP=3; the
+app's clock follows the vehicle's time stamps (clock = "sim"), so 60 s is simulated time.
+The second test flies a short flight ending with a return on each, then one whose app is
+killed.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ AUTOPILOTS = Path(os.environ.get("AIRCAP_AUTOPILOTS", REPO.parent / "shared" / "
 PX4_DIR = AUTOPILOTS / "px4-1.14.0-sih"
 APM_DIR = AUTOPILOTS / "arducopter-4.7.0-dev"
 HOME = (47.397742, 8.545594, 488.0)  # aircap's default origin; both autopilots start there
+# PX4 keeps its instance lock and socket in /tmp (/tmp/px4_lock-N, /tmp/px4-sock-N), which a
+# network namespace does not separate: a PX4 instance 0 of the user's (or a second test's)
+# would take this one's commands. Instances of their own, then (API link 14540 + i).
+PX4_INSTANCE = {"fly": 3, "kill": 4}
 FLY_S = 60.0
 WALL_LIMIT_S = 240
 
@@ -67,14 +75,15 @@ def _netns_ok() -> str:
 
 
 def _px4_copy(dst: Path) -> Path:
-    """A runnable copy of the PX4 folder (scripts/px4-sitl-copy.sh: its ``bin/px4-*`` module
-    links may arrive as small text files holding "px4"; they are made links again)."""
-    subprocess.run(["bash", str(REPO / "scripts/px4-sitl-copy.sh"), str(PX4_DIR), str(dst)],
-                   check=True, capture_output=True, timeout=60)
+    """A runnable copy of the PX4 folder (its ``bin/px4-*`` module links may arrive as small
+    text files holding "px4": aircap.sim_sitl.autopilots makes them links again)."""
+    from aircap.sim_sitl.autopilots import runnable_px4_copy
+
+    runnable_px4_copy(PX4_DIR, dst)
     return dst
 
 
-def _start(kind: str, work: Path, run_dir: str = "run") -> int:
+def _start(kind: str, work: Path, run_dir: str = "run", instance: int = 0) -> int:
     env = dict(os.environ)
     if kind == "px4":
         root = work / "px4" if (work / "px4").exists() else _px4_copy(work / "px4")
@@ -95,7 +104,8 @@ def _start(kind: str, work: Path, run_dir: str = "run") -> int:
              "--serial1", "udpclient:127.0.0.1:14560"],
             cwd=run, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         return proc.pid
-    r = subprocess.run(["bash", str(root / "start.sh"), str(work / run_dir)], env=env,
+    r = subprocess.run(["bash", str(root / "start.sh"), str(work / run_dir), str(instance)],
+                       env=env,
                        capture_output=True, text=True, timeout=60)
     if r.returncode != 0:
         raise RuntimeError(f"{kind} start.sh failed: {r.stdout}{r.stderr}")
@@ -160,7 +170,7 @@ def _expected_fence_items() -> list[tuple]:
 
 
 def _fly_app(kind: str, work: Path, end: str = "land", fly_s: float = FLY_S,
-             say=None) -> dict:
+             say=None, instance: int = 0) -> dict:
     """`aircap fly` (FlightApp in this process) on the autopilot already running here."""
     from aircap.flight.app import FlightApp
     from aircap.flight.clock import SimClock
@@ -169,7 +179,8 @@ def _fly_app(kind: str, work: Path, end: str = "land", fly_s: float = FLY_S,
 
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    url = "udpin://127.0.0.1:14540" if kind == "px4" else "udpin://127.0.0.1:14550"
+    url = f"udpin://127.0.0.1:{14540 + instance}" if kind == "px4" else \
+        "udpin://127.0.0.1:14550"
     out: dict = {"kind": kind}
     fl = FlightConfig(policy=str(REPO / "policies/1.4.onnx"),
                       fence=str(REPO / "docs/examples/fence.toml"), duration_s=fly_s,
@@ -235,11 +246,12 @@ def _fly(kind: str, work: Path) -> dict:
     """Inside the namespace: boot the autopilot, fly it at once, read its fence back."""
     work.mkdir(parents=True, exist_ok=True)
     t_boot = time.monotonic()
-    pid = _start(kind, work)
+    inst = PX4_INSTANCE["fly"]
+    pid = _start(kind, work, instance=inst)
     out: dict = {"kind": kind}
 
     def go():
-        out.update(_fly_app(kind, work, "land", FLY_S))
+        out.update(_fly_app(kind, work, "land", FLY_S, instance=inst))
         out["wall_s"] = time.monotonic() - t_boot
         out["fence_items"] = _download_fence(kind)
 
@@ -300,24 +312,25 @@ def _return_then_kill(kind: str, work: Path) -> dict:
     import threading
 
     work.mkdir(parents=True, exist_ok=True)
-    pid = _start(kind, work)
+    inst = PX4_INSTANCE["kill"]
+    pid = _start(kind, work, instance=inst)
     out: dict = {"kind": kind}
 
     def go():
         nonlocal pid
         t0 = time.monotonic()
-        out["return"] = _fly_app(kind, work / "a", "return", 15.0)
+        out["return"] = _fly_app(kind, work / "a", "return", 10.0, instance=inst)
         if kind == "px4":
             # PX4's SIH jitters on the ground after a landing ("Preflight Fail: horizontal
             # velocity unstable") and may refuse to arm again for minutes: a fresh boot
             os.kill(pid, 15)
             _wait_gone(pid)
-            pid = _start(kind, work, "run2")
+            pid = _start(kind, work, "run2", instance=inst)
         c = _second_link(kind)
         try:
             assert c.wait_heartbeat(timeout=20) is not None
             child = subprocess.Popen(
-                [sys.executable, __file__, "fly-only", kind, str(work / "b")],
+                [sys.executable, __file__, "fly-only", kind, str(work / "b"), str(inst)],
                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
             lines: list[str] = []
             reader = threading.Thread(target=lambda: lines.extend(child.stdout), daemon=True)
@@ -333,7 +346,7 @@ def _return_then_kill(kind: str, work: Path) -> dict:
             child.send_signal(signal.SIGKILL)
             child.wait(10)
             out["killed_while_tracking"] = tracking
-            after = _observe(c, 15.0, kind)
+            after = _observe(c, 12.0, kind)
             tracked_mode = 6 << 16 if kind == "px4" else 4
             out["mode_at_kill"] = before[-1]["mode"] if before else None
             out["child_said"] = [ln.rstrip() for ln in lines[-15:]]
@@ -385,9 +398,9 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
     why = _netns_ok()
     if why:
         pytest.skip(f"no private network namespace for the real autopilots: {why}")
-    procs = {k: _run_in_netns("fly", k, tmp_path / k) for k in ("px4", "ardupilot")}
     results = {}
-    for k, p in procs.items():
+    for k in ("px4", "ardupilot"):  # one after the other (see the module's docstring)
+        p = _run_in_netns("fly", k, tmp_path / k)
         try:
             text, _ = p.communicate(timeout=WALL_LIMIT_S)
         except subprocess.TimeoutExpired:
@@ -435,9 +448,9 @@ def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
     why = _netns_ok()
     if why:
         pytest.skip(f"no private network namespace for the real autopilots: {why}")
-    procs = {k: _run_in_netns("kill", k, tmp_path / k) for k in ("px4", "ardupilot")}
     results = {}
-    for k, p in procs.items():
+    for k in ("px4", "ardupilot"):  # one after the other (see the module's docstring)
+        p = _run_in_netns("kill", k, tmp_path / k)
         try:
             text, _ = p.communicate(timeout=WALL_LIMIT_S)
         except subprocess.TimeoutExpired:
@@ -469,10 +482,11 @@ def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
                **r["after_kill"]} for k, r in results.items()})
 
 
-if __name__ == "__main__" and len(sys.argv) == 4:
+if __name__ == "__main__" and len(sys.argv) in (4, 5):
     mode, kind_, work_ = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     if mode == "fly-only":  # a child of _return_then_kill: it prints what the app says
-        _fly_app(kind_, work_, "land", 600.0, say=lambda s: print(s, flush=True))
+        _fly_app(kind_, work_, "land", 600.0, say=lambda s: print(s, flush=True),
+                 instance=int(sys.argv[4]))
         sys.exit(0)
     run_ = {"fly": _fly, "kill": _return_then_kill}[mode]
     try:

@@ -7,6 +7,7 @@ in MAV_CMD_NAV_TAKEOFF itself: a failure is logged and the take-off goes on. No 
 
 import asyncio
 import logging
+from dataclasses import replace
 
 import pytest
 
@@ -151,3 +152,50 @@ def test_app_flies_on_ardupilot_when_the_altitude_call_fails(tmp_path):
     assert link.action.calls[-1] == ("takeoff",)
     assert any(e["kind"] == "tracking" for e in events)
     assert not any(e["kind"] == "takeoff_refused" for e in events)
+
+
+class LowReadingKinematic(KinematicLink):
+    """A vehicle whose altitude reads 1.5 m low (real PX4's estimate drifts by tenths of a
+    metre after boot; a field below the declared origin reads the same): it takes off to
+    altitude_m above where it stands, as PX4 and ArduPilot do, so it reports z = 4.5 m."""
+
+    OFFSET = -1.5
+
+    def state(self):
+        s = super().state()
+        if s is None:
+            return None
+        x, y, z = s.position_enu_m
+        return replace(s, position_enu_m=(x, y, z + self.OFFSET))
+
+
+def test_the_climb_is_measured_from_the_take_off_point(tmp_path):
+    """A vehicle reading 1.5 m low on the ground climbs its 6 m and reads z = 4.5 m: the app
+    must take that as done, not refuse it as "did not reach 5.4 m"."""
+    from aircap.core.contracts import ObservationSpec
+    from aircap.flight.app import FlightApp
+    from aircap.flight.clock import ScaledClock
+    from aircap.flight.flightlog import read_events
+    from aircap.runtime.testing import make_test_policy
+    from aircap.safety.fence import Geofence
+
+    pol = make_test_policy(tmp_path / "p.onnx", ObservationSpec(1), hidden=(16, 16))
+    log = tmp_path / "d1.parquet"
+    start = (6.0, 0.0, 0.0)
+    cfg = AppConfig(
+        drones=(DroneConfig(1, "kinematic", start_enu_m=start, log=str(log)),),
+        flight=FlightConfig(policy=str(pol), duration_s=1.0, clock="sim", log_dir=str(tmp_path),
+                            person_source="none", require_person=False, altitude_m=6.0,
+                            takeoff_timeout_s=5.0,
+                            control_socket=str(tmp_path / "s" / "p.sock")),
+        swarm=SwarmConfig(enabled=False))
+    clock = ScaledClock(10.0, max_gap_s=0.02)
+    link = LowReadingKinematic(drone_id=1, clock=clock, start_enu_m=start)
+    fence = Geofence(inclusion_polygons=(((-20, -20), (20, -20), (20, 20), (-20, 20)),),
+                     min_alt_m=-5.0, max_alt_m=15.0)
+    app = FlightApp(cfg, clock=clock, fence=fence, links={1: link},
+                    person_source=StaticPerson(clock), say=lambda s: None)
+    code = asyncio.run(asyncio.wait_for(app.run(), 60.0))
+    kinds = [e["kind"] for e in read_events(log).to_pylist()]
+    assert code == X.OK, kinds
+    assert "tracking" in kinds and "takeoff_refused" not in kinds
