@@ -7,8 +7,8 @@ and the fence read back from the autopilot with the MAVLink mission protocol is 
 exclusion circle included.
 
 Each flight runs inside its own network namespace (``unshare -rn``: a private loopback, so
-no port clashes with the rest of the suite), as this file run as a script; the two run side
-one after the other: run side by side with ArduCopter, PX4's SIH lost its simulated sensors
+no port clashes with the rest of the suite), as this file run as a script; the autopilots
+fly one after the other: run side by side with ArduCopter, PX4's SIH lost its simulated sensors
 after take-off in about half the runs ("No valid data from Baro 0", blind land), at 2x and
 at 1x alike; alone it flew every time. Speed-ups: PX4_SIM_SPEED_FACTOR=2, AP_SPEEDUP=3; the
 app's clock follows the vehicle's time stamps (clock = "sim"), so 60 s is simulated time.
@@ -263,7 +263,7 @@ def _fly(kind: str, work: Path) -> dict:
     return out
 
 
-def _observe(c, seconds: float, kind: str) -> list[dict]:
+def _observe(c, seconds: float, kind: str, until=None) -> list[dict]:
     """Samples of the vehicle from the second link for ``seconds`` (wall): ENU position,
     horizontal speed, armed, mode."""
     import pymap3d
@@ -290,7 +290,18 @@ def _observe(c, seconds: float, kind: str) -> list[dict]:
         e, n, _ = pymap3d.geodetic2enu(m.lat * 1e-7, m.lon * 1e-7, HOME[2], *HOME)
         out.append({"t": time.monotonic(), "e": e, "n": n, "u": m.relative_alt * 1e-3,
                      "speed": math.hypot(m.vx, m.vy) * 1e-2, "mode": mode, "armed": armed})
+        if until is not None and until(out):
+            break
     return out
+
+
+def _disarmed_for(s: float):
+    """A stop condition for _observe: disarmed for ``s`` seconds of wall time."""
+    def done(samples) -> bool:
+        since = next((a["t"] for a in reversed(samples) if a["armed"] is not False), None)
+        return samples[-1]["armed"] is False and (since is None
+                                                  or samples[-1]["t"] - since >= s)
+    return done
 
 
 def _wait_gone(pid: int, timeout_s: float = 15.0) -> None:
@@ -346,7 +357,9 @@ def _return_then_kill(kind: str, work: Path) -> dict:
             child.send_signal(signal.SIGKILL)
             child.wait(10)
             out["killed_while_tracking"] = tracking
-            after = _observe(c, 12.0, kind)
+            # PX4 lands and disarms by itself (bounded at 40 s); ArduCopter hovers: 12 s
+            after = (_observe(c, 40.0, kind, until=_disarmed_for(1.0)) if kind == "px4"
+                     else _observe(c, 12.0, kind))
             tracked_mode = 6 << 16 if kind == "px4" else 4
             out["mode_at_kill"] = before[-1]["mode"] if before else None
             out["child_said"] = [ln.rstrip() for ln in lines[-15:]]
