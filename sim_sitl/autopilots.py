@@ -175,11 +175,24 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+def netns_ok() -> str:
+    """'' when ``unshare -rn`` can give a process its own loopback here, else why not."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare or ip not found"
+    try:
+        r = subprocess.run(["unshare", "-rn", "sh", "-c", "ip link set lo up && echo ok"],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"unshare -rn failed: {e}"
+    return "" if r.stdout.strip() == "ok" else f"unshare -rn failed: {r.stderr.strip()[:200]}"
+
+
 def rtf_in_netns(kind: str, speed: float, seconds: float, timeout_s: float = 90.0) -> dict:
     """:func:`measure_rtf` in a private network namespace (``unshare -rn``); a dict with
     ``error`` when that or the autopilot is not available."""
-    if shutil.which("unshare") is None:
-        return {"kind": kind, "error": "unshare not found"}
+    why = netns_ok()
+    if why:
+        return {"kind": kind, "error": why}
     cmd = (f'ip link set lo up && exec "{sys.executable}" -m aircap.sim_sitl.autopilots rtf '
            f'{kind} {speed:g} {seconds:g}')
     try:

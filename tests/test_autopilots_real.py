@@ -22,7 +22,6 @@ import asyncio
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -64,14 +63,6 @@ class WalkingPerson:
         a = self.speed / self.radius * t
         vel = (-self.speed * math.sin(a), self.speed * math.cos(a), 0.0)
         return PersonEstimate(t, self.position(t), vel, math.atan2(vel[1], vel[0]))
-
-
-def _netns_ok() -> str:
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare or ip not found"
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", "ip link set lo up && echo ok"],
-                       capture_output=True, text=True, timeout=10)
-    return "" if r.stdout.strip() == "ok" else f"unshare -rn failed: {r.stderr.strip()[:200]}"
 
 
 def _px4_copy(dst: Path) -> Path:
@@ -401,19 +392,21 @@ def _run_in_netns(mode: str, kind: str, work: Path) -> subprocess.Popen:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
 
 
-@pytest.mark.autopilot
-@pytest.mark.sitl
-def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
+def _run_both(mode: str, tmp_path: Path) -> dict:
+    """Run ``mode`` on PX4, then on ArduCopter, each in its namespace (skipped with the
+    reason when the autopilots or namespaces are missing); their results by kind."""
+    from aircap.sim_sitl.autopilots import netns_ok
+
     missing = [str(p) for p in (PX4_DIR / "bin" / "px4", APM_DIR / "arducopter")
                if not p.exists()]
     if missing:
         pytest.skip(f"real autopilot SITL not found: {missing} (set AIRCAP_AUTOPILOTS)")
-    why = _netns_ok()
+    why = netns_ok()
     if why:
         pytest.skip(f"no private network namespace for the real autopilots: {why}")
     results = {}
     for k in ("px4", "ardupilot"):  # one after the other (see the module's docstring)
-        p = _run_in_netns("fly", k, tmp_path / k)
+        p = _run_in_netns(mode, k, tmp_path / k)
         try:
             text, _ = p.communicate(timeout=WALL_LIMIT_S)
         except subprocess.TimeoutExpired:
@@ -422,6 +415,13 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
         lines = [ln for ln in text.splitlines() if ln.startswith("RESULT ")]
         assert lines, f"{k}: no result\n{text[-6000:]}"
         results[k] = json.loads(lines[-1][7:])
+    return results
+
+
+@pytest.mark.autopilot
+@pytest.mark.sitl
+def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
+    results = _run_both("fly", tmp_path)
     expected = _expected_fence_items()
     for k, r in results.items():
         said = "\n".join(r.get("said", []))
@@ -454,24 +454,7 @@ def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
     offboard within its COM_OF_LOSS_T and lands; ArduCopter flies the last velocity for
     GUID_TIMEOUT (3 s) and then holds in GUIDED (copter.parm's FS_GCS_ENABLE = 0: no GCS
     failsafe). Neither leaves the fence."""
-    missing = [str(p) for p in (PX4_DIR / "bin" / "px4", APM_DIR / "arducopter")
-               if not p.exists()]
-    if missing:
-        pytest.skip(f"real autopilot SITL not found: {missing} (set AIRCAP_AUTOPILOTS)")
-    why = _netns_ok()
-    if why:
-        pytest.skip(f"no private network namespace for the real autopilots: {why}")
-    results = {}
-    for k in ("px4", "ardupilot"):  # one after the other (see the module's docstring)
-        p = _run_in_netns("kill", k, tmp_path / k)
-        try:
-            text, _ = p.communicate(timeout=WALL_LIMIT_S)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            text, _ = p.communicate()
-        lines = [ln for ln in text.splitlines() if ln.startswith("RESULT ")]
-        assert lines, f"{k}: no result\n{text[-6000:]}"
-        results[k] = json.loads(lines[-1][7:])
+    results = _run_both("kill", tmp_path)
     for k, r in results.items():
         assert r.get("error") is None, (k, r.get("error"), r.get("trace"),
                                         r.get("child_said"))

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -155,15 +154,6 @@ APM_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "autopilots" /
     "arducopter-4.7.0-dev"
 
 
-def _netns_ok() -> str:
-    """'' when `unshare -n` can give this test its own loopback, else why not."""
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare or ip not found"
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", "ip link set lo up && echo ok"],
-                       capture_output=True, text=True, timeout=10)
-    return "" if r.stdout.strip() == "ok" else f"unshare -rn failed: {r.stderr.strip()[:200]}"
-
-
 @pytest.mark.autopilot
 @pytest.mark.sitl
 def test_real_arducopter_refuses_unsigned_and_flies_through_the_relay(tmp_path):
@@ -175,7 +165,9 @@ def test_real_arducopter_refuses_unsigned_and_flies_through_the_relay(tmp_path):
     script."""
     if not (APM_DIR / "arducopter").exists():
         pytest.skip(f"real ArduCopter SITL not found at {APM_DIR}")
-    why = _netns_ok()
+    from aircap.sim_sitl.autopilots import netns_ok
+
+    why = netns_ok()
     if why:
         pytest.skip(f"no private network namespace for the real autopilot: {why}")
     r = subprocess.run(
