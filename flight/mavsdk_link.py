@@ -414,13 +414,12 @@ class MavsdkLink(VehicleLink):
         # its EKF uses GPS (35-40 s). Retried each second; the app bounds the whole call with
         # arm_timeout_s and reports the last refusal (``last_refusal``) when it runs out.
         while True:
-            if self.kind == "ardupilot":
-                self._poll_status()  # the vehicle's mode, fresh
             # ArduPilot arms in GUIDED, never in the mode it boots in: real ArduCopter lets
             # STABILIZE arm ~21 s after boot, before its EKF has a position, and then refuses
-            # the GUIDED take-off (issue 16). GUIDED cannot arm without a position, so the
-            # retries wait for it.
+            # the GUIDED take-off. GUIDED cannot arm without a position, so the retries wait
+            # for it.
             if self.kind == "ardupilot":
+                self._poll_status()  # the vehicle's mode, fresh
                 try:
                     await self._ardupilot_arm_in_guided()
                     return
