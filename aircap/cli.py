@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("aircap.flight.cmd_demo", "SITL + two drones flying the shipped 2.3 policy, then a summary"),
     "fly": ("aircap.flight.cmd_fly", "fly one drone (or a swarm config) with an ONNX policy"),
     "plot": ("aircap.flight.cmd_plot", "draw flight logs as PNG"),
+    "identify": ("aircap.flight.cmd_identify", "a vehicle's velocity response from flight logs"),
     "sitl": ("aircap.sim_sitl.cmd_sitl", "simulated PX4-like and Tello-like vehicles on loopback"),
     "policy": ("aircap.runtime.cmd_policy", "check, swap, shadow or promote ONNX policies"),
     "train": ("aircap.training.cmd_train", "train a policy with PPO (needs the train extra)"),

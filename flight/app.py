@@ -72,12 +72,13 @@ class Drone:
     events: list = field(default_factory=list)
 
 
-def _default_safety(cfg: AppConfig, fence):
-    """(filter, failsafe machine, FailsafeInputs) from aircap.safety."""
+def _default_safety(cfg: AppConfig, fence, drone: DroneConfig | None = None):
+    """(filter, failsafe machine, FailsafeInputs) from aircap.safety; the filter's vehicle
+    model and fence margin are ``drone``'s airframe's (AppConfig.safety_config)."""
     from aircap.safety.failsafe import FailsafeInputs, FailsafeMachine
     from aircap.safety.filter import SafetyFilter
 
-    filt = SafetyFilter(cfg.safety_config(), fence)
+    filt = SafetyFilter(cfg.safety_config(drone), fence)
     return filt, FailsafeMachine(cfg.failsafe_config()), FailsafeInputs
 
 
@@ -505,11 +506,23 @@ class FlightApp:
         connects, because the compiled filter's first construction in a fresh install
         compiles it (~25 s; later ones load numba's cache in ~1 s), which must not stall
         the loop while a vehicle is connected or taking off."""
-        self._safety_parts = [self.safety_factory(self.cfg, self.fence) for _ in self.drones]
+        self._safety_parts = [self._safety_for(dr) for dr in self.drones]
+
+    def _safety_for(self, dr: Drone):
+        if self.safety_factory is _default_safety:
+            parts = _default_safety(self.cfg, self.fence, dr.cfg)
+            c = parts[0].cfg
+            _, resp = self.cfg.airframe(dr.cfg)
+            self._event(dr, "airframe",
+                        f"{resp.source}: velocity tau {resp.tau_s:g} s, delay "
+                        f"{resp.delay_s:g} s, accel {resp.accel_xy_m_s2:g} m/s^2 -> filter "
+                        f"vehicle_tau_s {c.vehicle_tau_s:g} s, max_accel_xy "
+                        f"{c.max_accel_xy_m_s2:g} m/s^2, fence_margin_m {c.fence_margin_m:g} m")
+            return parts
+        return self.safety_factory(self.cfg, self.fence)
 
     def _build_cores(self):
-        filt_fs = self._safety_parts or [self.safety_factory(self.cfg, self.fence)
-                                         for _ in self.drones]
+        filt_fs = self._safety_parts or [self._safety_for(dr) for dr in self.drones]
         rt = self.runtime
         for dr, (filt, fsm, fsi) in zip(self.drones, filt_fs):
             dr.core = FlightLoop(
@@ -783,8 +796,8 @@ class FlightApp:
                                            f"feed: {e.strerror} (another aircap fly on the "
                                            f"same port?)") from None
                 self.drones = [Drone(d, self._make_link(d)) for d in self.cfg.drones]
-                self._build_safety()
                 self._open_logs()
+                self._build_safety()
                 try:
                     await self._start_swarm()
                 except OSError as e:

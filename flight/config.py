@@ -130,6 +130,9 @@ class DroneConfig:
     log: str = ""  # flight-log path; "" = <flight.log_dir>/drone<id>.parquet
     signing_key_hex: str = ""  # vehicle-link MAVLink 2 signing key; "" = unsigned
     signing_link_id: int = 0  # 0..255
+    # The vehicle's velocity response [tau_s, delay_s, accel_xy_m_s2] as `aircap identify`
+    # prints it; () = the one measured for this vehicle kind (aircap.safety.airframe).
+    response: tuple = ()
 
     def __post_init__(self):
         if not (isinstance(self.id, int) and not isinstance(self.id, bool) and 1 <= self.id <= 249):
@@ -146,6 +149,22 @@ class DroneConfig:
         if not math.isfinite(self.start_yaw_rad):
             raise ValueError("drone.start_yaw_rad must be finite")
         self._check_signing()
+        self.velocity_response()
+
+    def velocity_response(self):
+        """The drone's aircap.safety.airframe.VelocityResponse from ``response``, or None."""
+        if not self.response:
+            return None
+        from aircap.safety.airframe import VelocityResponse
+
+        r = self.response
+        if not isinstance(r, tuple | list) or len(r) != 3:
+            raise ValueError("drone.response must be [tau_s, delay_s, accel_xy_m_s2] "
+                             f"(as `aircap identify LOG` prints it), got {r!r}")
+        try:
+            return VelocityResponse(*r, source=f"drone {self.id}'s response")
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"drone.response: {e}") from None
 
     def _check_signing(self) -> None:
         n = self.signing_link_id
@@ -382,12 +401,25 @@ class AppConfig:
             out["swarm"] = bool(self.swarm.signing_key_hex)
         return out
 
-    def safety_config(self):
-        """aircap.safety SafetyConfig from [safety] (tick_s defaults to the policy period)."""
+    def safety_config(self, drone: DroneConfig | None = None):
+        """aircap.safety SafetyConfig from [safety] (tick_s defaults to the policy period);
+        for ``drone``, the vehicle model and fence margin derived from its airframe's
+        velocity response (aircap.safety.airframe.for_vehicle), keys set in [safety]
+        kept as they are."""
+        return self.airframe(drone)[0]
+
+    def airframe(self, drone: DroneConfig | None = None):
+        """(SafetyConfig, VelocityResponse or None) for ``drone`` (see safety_config)."""
         from aircap.safety.config import SafetyConfig
 
         d = {"tick_s": self.flight.period_s, **dict(self.safety)}
-        return SafetyConfig.from_dict(d, "[safety]")
+        base = SafetyConfig.from_dict(d, "[safety]")
+        if drone is None:
+            return base, None
+        from aircap.safety.airframe import for_vehicle
+
+        return for_vehicle(drone.vehicle, base, tuple(dict(self.safety)),
+                           drone.velocity_response())
 
     def integrity_config(self):
         """aircap.runtime IntegrityConfig from [integrity], or None when nothing is required."""

@@ -336,6 +336,12 @@ class ArduCopterVehicle(Px4Vehicle):
         self._offboard = None  # GUIDED holds the takeoff point until told otherwise
         return FlightMode.OFFBOARD
 
+    def _takeoff_climb_m_s(self) -> float:
+        # Real ArduCopter 4.7 SITL took 6.2 s from NAV_TAKEOFF to 95 % of 6 m (its take-off
+        # ramps the target and shapes it by jerk, tests/test_autopilots_real.py's parity
+        # session): a target rising at 1.1 m/s gives the same.
+        return 1.1
+
     def _landed_disarm_delay_s(self) -> float:
         if self.copter_mode in (C.LAND, C.RTL):
             return _LAND_DETECT_S  # ModeLand / ModeRTL disarm once the land detector agrees
@@ -659,6 +665,15 @@ class ArduCopterVehicle(Px4Vehicle):
         if not self.armed and self._t - self._boot_t < 0.5 * self.config.ekf_gps_delay_s:
             return
         super()._tx_home_position(now, d)
+
+    def _tx_global_position_int(self, now, d):
+        # Real ArduCopter 4.7 SITL sends GLOBAL_POSITION_INT with lat = lon = 0 (and no
+        # altitude or velocity) until its GPS has a fix: ~10 s after boot, of ~40 s before
+        # it arms in GUIDED (here 0.3 of the EKF delay).
+        if not self.armed and self._t - self._boot_t < 0.3 * self.config.ekf_gps_delay_s:
+            self._send("GLOBAL_POSITION_INT", px4._ms(now), 0, 0, 0, 0, 0, 0, 0, 65535)
+            return
+        super()._tx_global_position_int(now, d)
 
     def _tx_ekf_status_report(self, now, d):
         good = self.ekf_uses_gps

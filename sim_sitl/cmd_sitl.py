@@ -136,6 +136,10 @@ def add_arguments(p) -> None:
     p.add_argument("--ekf-delay", type=float, default=None, metavar="S",
                    help="ardupilot: seconds after boot before its EKF uses GPS and it can arm "
                         "(default 35, as ArduCopter SITL)")
+    p.add_argument("--response", choices=("real", "none"), default=None,
+                   help="velocity response of the MAVLink vehicles: real (default: shaped "
+                        "to the real PX4 / ArduCopter SITL's, measured) or none (the "
+                        "physics' own, faster)")
     p.add_argument("--campaign", action="store_true",
                    help="long-campaign preset (world.campaign_config): kinematic physics at "
                         "10 Hz in 50 Hz sub-steps, campaign telemetry, person at 2 Hz, "
@@ -196,6 +200,8 @@ def build_world_config(args):
         over["ekf_gps_delay_s"] = args.ekf_delay
     if args.dynamics:
         over["dynamics"] = args.dynamics
+    if getattr(args, "response", None):
+        over["response"] = args.response
     if args.seed is not None:
         over["seed"] = args.seed
     if args.person_seed is not None:

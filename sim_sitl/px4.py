@@ -113,7 +113,14 @@ from aircap.sim_sitl.px4_modes import (
     mode_for_offboard_loss,
     mode_from_command,
 )
-from aircap.sim_sitl.vehicle_model import Setpoint, SetpointMode, VehicleModel, VehicleState
+from aircap.sim_sitl.vehicle_model import (
+    ResponseShaping,
+    Setpoint,
+    SetpointMode,
+    Shaper,
+    VehicleModel,
+    VehicleState,
+)
 
 M = mavlink2  # short alias for constants
 
@@ -255,6 +262,8 @@ class Px4Config:
     max_mission_items: int = 500
     takeoff_tolerance_m: float = 0.25
     max_steps_per_call: int = 120_000  # bounds one step() call (1000 s at 120 Hz)
+    # velocity setpoint shaping before the model (what the real autopilot's response has)
+    response: ResponseShaping = ResponseShaping()
 
     def _param_table(self) -> dict:
         """Known parameters by name (a subclass for another autopilot names its own)."""
@@ -538,6 +547,7 @@ class Px4Vehicle:
         self.component_id = M.MAV_COMP_ID_AUTOPILOT1
         self.model = model
         self.config = cfg = config or Px4Config()
+        self._shaper = Shaper(cfg.response) if cfg.response.active else None
         self.origin = origin or GeoOrigin()
         self._geo = _Geodesy(self.origin)
         self._out = _Collector(cfg.max_queued_messages)
@@ -583,6 +593,7 @@ class Px4Vehicle:
         self._hold_enu = spawn.copy()
         self._hold_yaw = self.home_yaw
         self._takeoff_z = math.nan
+        self._takeoff_t0, self._takeoff_z0 = 0.0, 0.0
         self._takeoff_rel = float(self.params.get("MIS_TAKEOFF_ALT", 2.5))
         self._rtl_xy = (0.0, 0.0)
         self._rtl_phase = ""
@@ -638,7 +649,9 @@ class Px4Vehicle:
         n = 0
         while self._t + dt <= now + 1e-9 and n < self.config.max_steps_per_call:
             self.update(self._t)
-            self.model.step(dt, self.setpoint, self.armed)
+            sp = self.setpoint if self._shaper is None else \
+                self._shaper.apply(self.setpoint, dt, self.model)
+            self.model.step(dt, sp, self.armed)
             self._t += dt
             n += 1
         if n == self.config.max_steps_per_call:
@@ -1315,6 +1328,7 @@ class Px4Vehicle:
             self._takeoff_z = float(self.home_enu[2]) + self._takeoff_rel
             if not st.on_ground:  # a takeoff in the air never descends
                 self._takeoff_z = max(self._takeoff_z, float(pos[2]))
+            self._takeoff_t0, self._takeoff_z0 = now, float(pos[2])
         elif mode is FlightMode.RTL:
             self._rtl_phase = "climb"
             self._rtl_xy = (float(pos[0]), float(pos[1]))
@@ -1539,7 +1553,11 @@ class Px4Vehicle:
         if mode is FlightMode.LAND:
             return _SP_LAND
         if mode is FlightMode.TAKEOFF:
-            target = (float(self._hold_enu[0]), float(self._hold_enu[1]), self._takeoff_z)
+            z = self._takeoff_z
+            rate = self._takeoff_climb_m_s()
+            if rate > 0.0:  # the target climbs at this rate (ArduCopter ramps its take-off)
+                z = min(z, self._takeoff_z0 + rate * max(0.0, now - self._takeoff_t0))
+            target = (float(self._hold_enu[0]), float(self._hold_enu[1]), z)
             if pos[2] >= self._takeoff_z - self.config.takeoff_tolerance_m:
                 self.mode = self._after_takeoff_mode()  # PX4 loiters at the takeoff point
                 self._hold_enu = np.array(target)
@@ -1564,6 +1582,11 @@ class Px4Vehicle:
         if st.on_ground:
             return _SP_LAND
         return self._hold_setpoint()
+
+    def _takeoff_climb_m_s(self) -> float:
+        """Rate at which the take-off target rises (0: the target is the altitude at once,
+        PX4's take-off)."""
+        return 0.0
 
     def _offboard_setpoint(self, st) -> Setpoint:
         sp = self._offboard

@@ -62,3 +62,65 @@ class VehicleModel(Protocol):
     @property
     def state(self) -> VehicleState:
         """The latest state (after the last step)."""
+
+
+@dataclass(frozen=True)
+class ResponseShaping:
+    """How the emulated autopilot shapes a velocity setpoint before its controllers see it,
+    as real autopilots do (PX4's trajectory generator, ArduCopter's AC_PosControl input
+    shaping): the velocity follows the setpoint through a first-order lag ``tau_s`` with
+    the acceleration limited to ``accel_m_s2`` (0 = unlimited) and the yaw rate arrives
+    ``yaw_delay_s`` late. Chosen per autopilot and physics so that the emulation's response,
+    identified from a flight (aircap.safety.airframe.identify), is the real SITL's
+    (tests/test_sitl_response.py); all zero = the setpoint as sent."""
+
+    tau_s: float = 0.0
+    accel_m_s2: float = 0.0
+    yaw_delay_s: float = 0.0
+
+    def __post_init__(self):
+        for name in ("tau_s", "accel_m_s2", "yaw_delay_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and 0.0 <= v <= 5.0):
+                raise ValueError(f"ResponseShaping.{name} must be in [0, 5], got {v!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.tau_s > 0.0 or self.accel_m_s2 > 0.0 or self.yaw_delay_s > 0.0
+
+
+class Shaper:
+    """The state of :class:`ResponseShaping` for one vehicle (pure: dt comes in)."""
+
+    def __init__(self, cfg: ResponseShaping):
+        self.cfg = cfg
+        self._v: list[float] | None = None
+        self._yaw: list[float] = []
+
+    def apply(self, sp: Setpoint, dt: float, model) -> Setpoint:
+        """The setpoint ``model`` (a VehicleModel: its velocity seeds the lag) gets."""
+        c = self.cfg
+        if sp.mode is not SetpointMode.VELOCITY or not c.active:
+            self._v, self._yaw = None, []  # start again from the vehicle's own velocity
+            return sp
+        if self._v is None:
+            self._v = [float(x) if math.isfinite(x) else 0.0
+                       for x in model.state.velocity_enu_m_s]
+        v = self._v
+        k = 1.0 if c.tau_s <= 0.0 else min(1.0, dt / c.tau_s)
+        dv = [(s - x) * k for s, x in zip(sp.velocity_enu_m_s, v, strict=True)]
+        if c.accel_m_s2 > 0.0:
+            lim = c.accel_m_s2 * dt
+            n = math.hypot(dv[0], dv[1])
+            if n > lim:
+                dv[0], dv[1] = dv[0] * lim / n, dv[1] * lim / n
+        for i in range(3):
+            v[i] += dv[i]
+        wr = sp.yaw_rate_rad_s
+        if c.yaw_delay_s > 0.0:
+            q = self._yaw
+            q.append(wr)
+            n_late = max(1, round(c.yaw_delay_s / dt))
+            wr = q.pop(0) if len(q) > n_late else 0.0
+        return Setpoint(SetpointMode.VELOCITY, velocity_enu_m_s=(v[0], v[1], v[2]),
+                        yaw_rate_rad_s=wr)

@@ -49,6 +49,7 @@ from .faults import (
     WindConfig,
 )
 from .feeds import FollowTargetFeed, MocapFeed
+from .vehicle_model import ResponseShaping
 
 Addr = tuple[str, int]
 KINDS = ("px4", "tello")
@@ -86,6 +87,19 @@ class VehicleSpec:
                              f"{self.bind_ip!r}")
 
 
+# Velocity setpoint shaping per (autopilot, physics), so that the emulated vehicle's
+# response identifies (aircap identify) as the real SITL's: PX4 1.14 SIH velocity tau 0.82 s
+# + delay 0.1 s, acceleration ~2.5 m/s^2, yaw ~3 ticks late; ArduCopter 4.7 tau 0.91 s,
+# no delay, ~3 m/s^2, yaw ~4 ticks late (aircap.safety.airframe.MEASURED;
+# tests/test_sitl_response.py checks the match).
+RESPONSE_SHAPING: dict[tuple[str, str], ResponseShaping] = {
+    ("px4", "jsbsim"): ResponseShaping(0.18, 2.8, 0.1),
+    ("px4", "kinematic"): ResponseShaping(0.67, 2.5, 0.15),
+    ("ardupilot", "jsbsim"): ResponseShaping(0.15, 3.0, 0.1),
+    ("ardupilot", "kinematic"): ResponseShaping(0.58, 3.0, 0.25),
+}
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     vehicles: tuple[VehicleSpec, ...] = (VehicleSpec(),)
@@ -105,7 +119,7 @@ class WorldConfig:
     mocap_hz: float = 50.0
     follow_target_hz: float = 10.0
     follow_target_addrs: tuple[Addr, ...] = (("127.0.0.1", 14650),)  # aircap fly's default
-    follow_target_on_vehicle_links: bool = True
+    follow_target_on_vehicle_links: bool = True  # PX4-like vehicles only (ArduPilot never)
     link: LinkFaultConfig = field(default_factory=LinkFaultConfig)
     wind: WindConfig = field(default_factory=WindConfig)
     gps: GpsConfig = field(default_factory=GpsConfig)
@@ -126,6 +140,9 @@ class WorldConfig:
     autopilot: str = "px4"
     ardupilot_params: tuple[tuple[str, float], ...] = ()
     ekf_gps_delay_s: float = 35.0
+    # "real": the MAVLink vehicles shape velocity setpoints so that their response is the
+    # real autopilot's (RESPONSE_SHAPING); "none": the physics' own, faster response
+    response: str = "real"
 
     def __post_init__(self):
         # An empty tuple is the person alone (its FOLLOW_TARGET and mocap feeds), to pair with
@@ -155,6 +172,9 @@ class WorldConfig:
                              "'ardupilot' give ardupilot_params (e.g. FENCE_ACTION)")
         if self.autopilot == "px4" and self.ardupilot_params:
             raise ValueError("WorldConfig.ardupilot_params need autopilot = 'ardupilot'")
+        if self.response not in ("real", "none"):
+            raise ValueError(f"WorldConfig.response must be 'real' or 'none', got "
+                             f"{self.response!r}")
         if not (math.isfinite(self.ekf_gps_delay_s) and 0.0 <= self.ekf_gps_delay_s <= 600.0):
             raise ValueError("WorldConfig.ekf_gps_delay_s must be in [0, 600] s")
         if not (math.isfinite(self.kinematic_substep_s) and 0 <= self.kinematic_substep_s <= 0.1):
@@ -318,17 +338,20 @@ class SitlWorld:
             rates = CAMPAIGN_STREAM_RATES_HZ + tuple(rates)
         self._clean = cfg.link.is_clean
         self._rx_pending = 0  # datagrams handed to deliver() not yet given to a core
+        shaping = RESPONSE_SHAPING[(cfg.autopilot, cfg.dynamics)] \
+            if cfg.response == "real" else ResponseShaping()
         if cfg.autopilot == "ardupilot":
             from .ardupilot import ArduCopterConfig, ArduCopterVehicle
 
             mav_cls = ArduCopterVehicle
             px4_cfg = ArduCopterConfig(physics_dt_s=self.dt, params=cfg.ardupilot_params,
                                        stream_rates_hz=rates,
-                                       ekf_gps_delay_s=cfg.ekf_gps_delay_s)
+                                       ekf_gps_delay_s=cfg.ekf_gps_delay_s,
+                                       response=shaping)
         else:
             mav_cls = Px4Vehicle
             px4_cfg = Px4Config(physics_dt_s=self.dt, params=cfg.px4_params,
-                                stream_rates_hz=rates)
+                                stream_rates_hz=rates, response=shaping)
         for spec in cfg.vehicles:
             if spec.kind == "px4":
                 i = len(self.px4)
@@ -373,13 +396,16 @@ class SitlWorld:
     # -- construction helpers --------------------------------------------------------------
     def _model(self, spec: VehicleSpec, dynamics: str) -> FaultedModel:
         cfg = self.cfg
+        # landing speed: PX4's MPC_LAND_SPEED 0.7 m/s, ArduCopter's LAND_SPEED 0.5 m/s
+        land = 0.5 if cfg.autopilot == "ardupilot" else 0.7
         if dynamics == "jsbsim":
             from .jsbsim_model import F450Config, JsbsimVehicle
 
             inner = JsbsimVehicle(F450Config(physics_hz=cfg.effective_tick_hz,
                                              origin_lat_deg=cfg.origin[0],
                                              origin_lon_deg=cfg.origin[1],
-                                             origin_alt_m=cfg.origin[2]))
+                                             origin_alt_m=cfg.origin[2],
+                                             land_speed_m_s=land))
         else:
             from .kinematic import KinematicVehicle
 
@@ -390,7 +416,7 @@ class SitlWorld:
             else:
                 from .kinematic import KinematicConfig
 
-                kcfg = KinematicConfig()
+                kcfg = KinematicConfig(land_speed_m_s=land)
             if cfg.kinematic_substep_s:
                 import dataclasses
 
@@ -549,8 +575,8 @@ class SitlWorld:
         pos, vel, yaw = self.person_state()
         data = self.follow.follow_target(t, pos, vel, yaw)
         push = self._push
-        if self.cfg.follow_target_on_vehicle_links:
-            for core in self.px4:
+        if self.cfg.follow_target_on_vehicle_links and self.cfg.autopilot == "px4":
+            for core in self.px4:  # (real ArduPilot never sends FOLLOW_TARGET on its link)
                 ep = self._ep[("px4", core.instance)]
                 push(ep, (data, ep.remote), t)
         gcs = self._ep[("gcs",)]
@@ -588,7 +614,7 @@ class SitlWorld:
                          f"{c.mocap_hz:g} Hz -> {c.mocap_addr[0]}:{c.mocap_addr[1]}")
         if c.follow_target_hz:
             dests = [f"{a[0]}:{a[1]}" for a in c.follow_target_addrs]
-            if c.follow_target_on_vehicle_links and self.px4:
+            if c.follow_target_on_vehicle_links and self.px4 and c.autopilot == "px4":
                 dests.append(f"every {c.autopilot} link")
             lines.append(f"person: FOLLOW_TARGET sysid 250 {c.follow_target_hz:g} Hz -> "
                          + ", ".join(dests))

@@ -204,6 +204,10 @@ def _fly_app(kind: str, work: Path, end: str = "land", fly_s: float = FLY_S,
     out["dist_median_m"] = d[len(d) // 2] if d else math.nan
     out["dist_min_m"] = d[0] if d else math.nan
     out["fence_distance_min_m"] = min(t["fence_distance_m"])
+    from aircap.safety.airframe import identify
+
+    resp = identify(t).response()
+    out["response"] = None if resp is None else [resp.tau_s, resp.delay_s, resp.accel_xy_m_s2]
     return out
 
 
@@ -385,6 +389,31 @@ def _return_then_kill(kind: str, work: Path) -> dict:
     return out
 
 
+def _parity(kind: str, work: Path) -> dict:
+    """Inside the namespace: the scripted session (aircap.sim_sitl.parity) against real
+    ArduCopter, then against aircap's emulation of it (JSBSim physics), both at 3x."""
+    from aircap.sim_sitl.parity import scripted_session
+
+    out: dict = {"kind": kind}
+    work.mkdir(parents=True, exist_ok=True)
+    pid = _start("ardupilot", work)
+    try:
+        out["real"] = scripted_session(wall_limit_s=100.0)
+    finally:
+        os.kill(pid, 15)
+        _wait_gone(pid)
+    log = open(work / "sitl.log", "w")  # noqa: SIM115 - open for the child's life
+    emu = subprocess.Popen([sys.executable, "-m", "aircap", "sitl", "--autopilot", "ardupilot",
+                            "--vehicles", "1", "--speed", "3", "--duration", "400"],
+                           cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        out["emulation"] = scripted_session(wall_limit_s=100.0)
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    return out
+
+
 def _run_in_netns(mode: str, kind: str, work: Path) -> subprocess.Popen:
     return subprocess.Popen(
         ["unshare", "-rn", "sh", "-c",
@@ -392,7 +421,7 @@ def _run_in_netns(mode: str, kind: str, work: Path) -> subprocess.Popen:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
 
 
-def _run_both(mode: str, tmp_path: Path) -> dict:
+def _run_both(mode: str, tmp_path: Path, kinds=("px4", "ardupilot")) -> dict:
     """Run ``mode`` on PX4, then on ArduCopter, each in its namespace (skipped with the
     reason when the autopilots or namespaces are missing); their results by kind."""
     from aircap.sim_sitl.autopilots import netns_ok
@@ -405,7 +434,7 @@ def _run_both(mode: str, tmp_path: Path) -> dict:
     if why:
         pytest.skip(f"no private network namespace for the real autopilots: {why}")
     results = {}
-    for k in ("px4", "ardupilot"):  # one after the other (see the module's docstring)
+    for k in kinds:  # one after the other (see the module's docstring)
         p = _run_in_netns(mode, k, tmp_path / k)
         try:
             text, _ = p.communicate(timeout=WALL_LIMIT_S)
@@ -435,13 +464,20 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
         assert r["track_s"] >= 0.9 * FLY_S - 5.0, (k, r["track_s"])
         assert 2.0 < r["dist_median_m"] < 15.0, (k, r["dist_median_m"])  # it followed
         assert r["fence_distance_min_m"] > 0.0, k  # never left the fence
+        # the velocity response the safety layer assumes for this autopilot is what it did
+        from aircap.safety.airframe import MEASURED
+
+        tau, delay, accel = r["response"]
+        m = MEASURED[k]
+        assert tau + delay == pytest.approx(m.stop_lag_s, rel=0.2), (k, r["response"], m)
+        assert accel >= 0.8 * m.accel_xy_m_s2, (k, r["response"], m)
         got = r["fence_items"]
         assert len(got) == len(expected), (k, got)
         for (c1, p1, la1, lo1), (c2, p2, la2, lo2) in zip(got, expected, strict=True):
             assert c1 == c2 and p1 == pytest.approx(p2, abs=0.01), (k, got, expected)
             assert la1 == pytest.approx(la2, abs=2e-7) and lo1 == pytest.approx(lo2, abs=2e-7)
     print({k: {f: r[f] for f in ("wall_s", "arm_refusals", "track_s", "dist_median_m",
-                                 "dist_min_m", "fence_distance_min_m")}
+                                 "dist_min_m", "fence_distance_min_m", "response")}
            for k, r in results.items()})
 
 
@@ -478,13 +514,47 @@ def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
                **r["after_kill"]} for k, r in results.items()})
 
 
+@pytest.mark.autopilot
+@pytest.mark.sitl
+def test_emulation_parity_with_real_arducopter(tmp_path):
+    """One scripted MAVLink session (aircap.sim_sitl.parity: position, GUIDED, arm retried,
+    take-off to 6 m, a 3 m/s velocity step, a 1 rad/s yaw step, LAND to disarm) against real
+    ArduCopter 4.7 SITL and against aircap's emulation of it: what a client sees is the
+    same (times on the vehicle's clock), within the tolerances below."""
+    r = _run_both("parity", tmp_path, kinds=("ardupilot",))["ardupilot"]
+    assert r.get("error") is None, r
+    real, emu = r["real"], r["emulation"]
+    for name, x in (("real", real), ("emulation", emu)):
+        assert x["zero_before_fix"], (name, x)  # GLOBAL_POSITION_INT 0, 0 before a fix
+        assert not x["follow_target_seen"], (name, x)  # nothing but the vehicle on its link
+        assert x["arm_refusals"] >= 5, (name, x)  # GUIDED refused until the EKF has GPS
+        assert x["fix_s"] < x["home_s"] < x["armed_s"], (name, x)
+
+    def close(key, rel=None, abs_=None):
+        a, b = real[key], emu[key]
+        tol = abs_ if abs_ is not None else rel * a
+        assert abs(a - b) <= tol, (key, a, b, real, emu)
+
+    close("fix_s", abs_=4.0)
+    close("home_s", abs_=4.0)
+    close("armed_s", rel=0.25)
+    close("takeoff_s", rel=0.25)
+    close("step_t63_s", rel=0.2)
+    close("step_t90_s", rel=0.25)
+    close("yaw_t50_s", abs_=0.15)
+    close("land_s", rel=0.25)
+    keys = ("fix_s", "home_s", "armed_s", "arm_refusals", "takeoff_s", "step_t63_s",
+            "step_t90_s", "yaw_t50_s", "land_s")
+    print({"real": {k: real[k] for k in keys}, "emulation": {k: emu[k] for k in keys}})
+
+
 if __name__ == "__main__" and len(sys.argv) in (4, 5):
     mode, kind_, work_ = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     if mode == "fly-only":  # a child of _return_then_kill: it prints what the app says
         _fly_app(kind_, work_, "land", 600.0, say=lambda s: print(s, flush=True),
                  instance=int(sys.argv[4]))
         sys.exit(0)
-    run_ = {"fly": _fly, "kill": _return_then_kill}[mode]
+    run_ = {"fly": _fly, "kill": _return_then_kill, "parity": _parity}[mode]
     try:
         res = run_(kind_, work_)
     except Exception as e:  # noqa: BLE001 - reported to the test as the result
