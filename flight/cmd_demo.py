@@ -62,6 +62,12 @@ def add_arguments(p) -> None:
                    help="--target detector: the person also wears shoulder markers (3, 4)")
     p.add_argument("--camera-port", type=int, default=8554,
                    help="--target detector: the SITL camera server's HTTP port (8554)")
+    p.add_argument("--autopilot-sitl", choices=("px4", "ardupilot"), default=None,
+                   help="fly the two drones on the real PX4 1.14 SIH or ArduCopter 4.7 SITL "
+                        "of $AIRCAP_AUTOPILOTS (default ../shared/autopilots) instead of "
+                        "aircap's emulation; the SITL world serves the person alone "
+                        "(default --speed 1: two real autopilots, the world and two fly "
+                        "processes share this machine's cores)")
     p.add_argument("--search-orbit", type=float, default=0.0, metavar="S",
                    help="--target detector: detector.search_orbit_s (0 = off): fly the "
                         "formation around the lost person's last point for up to S s")
@@ -305,6 +311,26 @@ def _warm_compiled_kernels(warnings: list[str]) -> None:
         warnings.append("the safety filter runs its Python backend (numba unavailable)")
 
 
+def _start_real_autopilots(kind: str, root: Path, out: Path, n: int, speed: float) -> list:
+    """Start ``n`` real autopilot SITLs (aircap.sim_sitl.autopilots), drone i's home 4 i m
+    east of the origin; PX4 instances 0..n-1 (API link 14540 + i), ArduCopter instances
+    0..n-1 (SERIAL0 to 14550 + i, system id i + 1). Returns the handles (terminate())."""
+    from aircap.sim_sitl import autopilots
+
+    if kind == "px4":
+        copy = out / "px4-sitl"
+        if not (copy / "bin" / "px4").exists():
+            autopilots.runnable_px4_copy(root, copy)
+        root = copy
+    lat, lon, alt = autopilots.HOME
+    m_per_deg_lon = 111_320.0 * math.cos(math.radians(lat))
+    handles = []
+    for i in range(n):
+        home = (lat, lon + 4.0 * i / m_per_deg_lon, alt)
+        handles.append(autopilots.start(kind, root, out / f"{kind}-{i}", speed, i, home))
+    return handles
+
+
 def run_demo_sitl(args) -> dict:
     """The SITL path: world here, one `aircap fly` subprocess per drone."""
     import asyncio
@@ -322,7 +348,22 @@ def run_demo_sitl(args) -> dict:
     policy, team = pick_policy(args, out, warnings)
     fence = args.fence or _default_fence_file()
     n = 2
-    wc = WorldConfig(vehicles=default_vehicles(n, 0), dynamics="jsbsim", person_seed=args.seed,
+    real = getattr(args, "autopilot_sitl", None)
+    autopilot_root = None
+    if real:
+        from aircap.sim_sitl import autopilots
+
+        autopilot_root = autopilots.autopilots_dir() / (
+            autopilots.PX4_NAME if real == "px4" else autopilots.APM_NAME)
+        if not autopilot_root.exists():
+            msg = (f"--autopilot-sitl {real}: no real SITL at {autopilot_root} (set "
+                   "AIRCAP_AUTOPILOTS to the folder holding px4-1.14.0-sih and "
+                   "arducopter-4.7.0-dev)")
+            print(f"aircap demo: {msg}", file=sys.stderr)
+            return {"exit_code": 1, "error": msg, "warnings": warnings, "wall_s": 0.0,
+                    "simulated_s": 0.0, "vehicles": f"real {real} SITL (not found)"}
+    wc = WorldConfig(vehicles=() if real else default_vehicles(n, 0), dynamics="jsbsim",
+                     person_seed=args.seed,
                      follow_target_addrs=tuple(("127.0.0.1", 14650 + i) for i in range(n)),
                      follow_target_on_vehicle_links=False)
     _warm_compiled_kernels(warnings)
@@ -342,11 +383,13 @@ def run_demo_sitl(args) -> dict:
                               # only for frames without a capture stamp (X-Timestamp)
                               f'frame_latency_s = 0.08\n'
                               f'search_orbit_s = {getattr(args, "search_orbit", 0.0)}\n')
+        vehicle = real or "px4"
+        port = (14550 if vehicle == "ardupilot" else 14540) + i
         text = f"""# written by aircap demo
 [drone]
 id = {i + 1}
-vehicle = "px4"
-url = "udpin://127.0.0.1:{14540 + i}"
+vehicle = "{vehicle}"
+url = "udpin://127.0.0.1:{port}"
 log = "{log}"
 
 [flight]
@@ -363,6 +406,8 @@ control_socket = "{out / 'sock' / f'drone{i + 1}.sock'}"
 takeoff_timeout_s = 60.0
 person_timeout_s = 60.0
 connect_timeout_s = 60.0
+arm_timeout_s = 120.0
+health_timeout_s = 120.0
 
 [follow_target]
 bind = "127.0.0.1:{14650 + i}"
@@ -373,8 +418,10 @@ bind = "127.0.0.1:{15000 + i}"
 peers = [{peers}]
 
 [safety]
-# The filter's vehicle model is the task model's (tau 0.25 s); the JSBSim airframe lags
-# more and overshoots the default 0.5 m fence margin by ~0.6 m at 5 m/s.
+# The vehicle model comes from the airframe (aircap.safety.airframe). The demo's person
+# walks up to the fence's edge, and the person keep-out outranks the fence: a drone cornered
+# there backs out of it (on real PX4, 0.02 m, with the derived 0.5 m margin); 1.5 m leaves
+# it room.
 fence_margin_m = 1.5
 """
         p = out / f"drone{i + 1}.toml"
@@ -393,6 +440,8 @@ fence_margin_m = 1.5
             exc = sim.exception() if sim.done() else TimeoutError("SITL did not bind in 30 s")
             raise RuntimeError(f"the SITL did not start: {exc}")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if real:
+            started.extend(_start_real_autopilots(real, autopilot_root, out, n, args.speed))
         cams = None
         if getattr(args, "target", "follow_target") == "detector":
             (out / "truth.npy").unlink(missing_ok=True)
@@ -434,14 +483,20 @@ fence_margin_m = 1.5
                 except TimeoutError:
                     cams.kill()
                     await cams.wait()
+            for a in started:
+                a.terminate()
             stop.set()
             stats = await sim
         return codes, stats
+
+    started: list = []
 
     t0 = time.monotonic()
     try:
         codes, stats = asyncio.run(main())
     except (RuntimeError, OSError) as e:
+        for a in started:
+            a.terminate()
         print(f"aircap demo: {e}", file=sys.stderr)
         return {"exit_code": 1, "error": str(e), "warnings": warnings, "wall_s": 0.0,
                 "simulated_s": 0.0, "vehicles": "SITL (failed to start)"}
@@ -449,7 +504,9 @@ fence_margin_m = 1.5
     summary = {"exit_code": max(codes, key=abs) if codes else 1, "exit_codes": codes,
                "simulated_s": args.duration, "sim_world_s": round(stats["sim_s"], 2),
                "wall_s": round(wall, 2), "speed": args.speed,
-               "vehicles": "SITL: 2 JSBSim multirotors behind PX4-like MAVLink (MAVSDK 4)",
+               "vehicles": (f"real {real} SITL x2 ({autopilot_root.name}), aircap's person"
+                            if real else
+                            "SITL: 2 JSBSim multirotors behind PX4-like MAVLink (MAVSDK 4)"),
                "policy": policy, "fence": fence, "warnings": warnings,
                "fly_output": [str(out / f"drone{i + 1}.out") for i in range(n)]}
     if getattr(args, "target", "follow_target") == "detector":
@@ -545,7 +602,8 @@ def _defaults(args) -> None:
     """Fill --speed and --timeout when not given (see add_arguments)."""
     if args.speed is None:
         sitl_detector = getattr(args, "target", "") == "detector" and not args.inprocess
-        args.speed = 0.5 if sitl_detector else 2.0
+        real = getattr(args, "autopilot_sitl", None) and not args.inprocess
+        args.speed = 0.5 if sitl_detector else (1.0 if real else 2.0)
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise SystemExit(f"aircap demo: --speed must be > 0, got {args.speed!r}")
     if args.timeout is None:

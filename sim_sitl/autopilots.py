@@ -87,15 +87,16 @@ class _Detached:
         raise subprocess.TimeoutExpired(str(self.pid), timeout)
 
 
-def start(kind: str, root: Path, work: Path, speed: float, instance: int = 0):
+def start(kind: str, root: Path, work: Path, speed: float, instance: int = 0,
+          home: tuple[float, float, float] = HOME):
     """Start one autopilot (``kind`` px4 or ardupilot) from ``root`` in ``work``. PX4 by
     its start.sh, detached; ArduCopter with this process its parent (its SITL exits when
     the parent does). PX4 talks to udpin 14540 + instance (API) and 14550 (GCS), ArduCopter
-    to 14550 (SERIAL0)."""
+    to 14550 + instance (SERIAL0) as system id instance + 1."""
     work.mkdir(parents=True, exist_ok=True)
     if kind == "px4":  # its own start script (PX4 runs detached; stop it by the PID)
-        env = dict(os.environ, PX4_SIM_SPEED_FACTOR=f"{speed:g}", PX4_HOME_LAT=str(HOME[0]),
-                   PX4_HOME_LON=str(HOME[1]), PX4_HOME_ALT=str(HOME[2]))
+        env = dict(os.environ, PX4_SIM_SPEED_FACTOR=f"{speed:g}", PX4_HOME_LAT=str(home[0]),
+                   PX4_HOME_LON=str(home[1]), PX4_HOME_ALT=str(home[2]))
         r = subprocess.run(["bash", str(root / "start.sh"), str(work), str(instance)], env=env,
                            capture_output=True, text=True, timeout=60)
         if r.returncode != 0:
@@ -103,12 +104,12 @@ def start(kind: str, root: Path, work: Path, speed: float, instance: int = 0):
         return _Detached(int(r.stdout.split()[-1]))
     if kind == "ardupilot":
         log = open(work / "arducopter.log", "w")  # noqa: SIM115 - open for the child's life
-        (work / "instance.parm").write_text("SYSID_THISMAV 1\n")
+        (work / "instance.parm").write_text(f"SYSID_THISMAV {instance + 1}\n")
         env = dict(os.environ)
         argv = [str(root / "arducopter"), "--model", "+", "--speedup", f"{speed:g}",
-                "--home", f"{HOME[0]},{HOME[1]},{HOME[2]},0", "--defaults",
+                "--home", f"{home[0]},{home[1]},{home[2]},0", "--defaults",
                 f"{root / 'copter.parm'},{work / 'instance.parm'}", "-I", str(instance), "-w",
-                "--serial0", "udpclient:127.0.0.1:14550"]
+                "--serial0", f"udpclient:127.0.0.1:{14550 + instance}"]
     else:
         raise ValueError(f"kind must be 'px4' or 'ardupilot', got {kind!r}")
     return subprocess.Popen(argv, cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT,

@@ -223,3 +223,19 @@ def test_aircap_identify_prints_the_fit_of_a_flight_log(tmp_path, capsys):
 def test_replace_keeps_configs_hashable_for_the_cache():
     base = dataclasses.replace(SafetyConfig(), max_speed_xy_m_s=4.0)
     assert derive(MEASURED["px4"], base) is derive(MEASURED["px4"], base)
+
+
+def test_demo_on_missing_real_autopilots_says_where_it_looked(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    from aircap.flight import cmd_demo
+
+    monkeypatch.setenv("AIRCAP_AUTOPILOTS", str(tmp_path / "none"))
+    p = argparse.ArgumentParser()
+    cmd_demo.add_arguments(p)
+    args = p.parse_args(["--autopilot-sitl", "ardupilot", "--out", str(tmp_path / "o")])
+    cmd_demo._defaults(args)
+    assert args.speed == 1.0  # two real autopilots share the cores: real time by default
+    s = cmd_demo.run_demo_sitl(args)
+    assert s["exit_code"] == 1 and "no real SITL at" in s["error"]
+    assert "AIRCAP_AUTOPILOTS" in capsys.readouterr().err

@@ -231,10 +231,11 @@ def test_coarse_euler_without_substeps_stays_close():
 def test_campaign_world_flies_the_fine_worlds_trajectory():
     """World level: 10 Hz ticks with 50 Hz sub-steps vs a 50 Hz world, same commands (arm,
     takeoff, offboard velocity), same person: the positions agree to float rounding (the
-    set points change at 0.1 s tick boundaries in both)."""
+    set points change at 0.1 s tick boundaries in both). Without the autopilot's setpoint
+    shaping (WorldConfig.response), which runs at the world's tick, not the model's."""
     def run(**kw):
         w = SitlWorld(WorldConfig(vehicles=cmd_sitl.default_vehicles(1, 0), dynamics="kinematic",
-                                  telemetry="campaign", mocap_hz=0.0, **kw))
+                                  telemetry="campaign", mocap_hz=0.0, response="none", **kw))
         _fly_up(w, until=8.0)
         m = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
         traj = []
