@@ -50,6 +50,7 @@ class _Session:
         self.r: dict = {"zero_before_fix": False, "follow_target_seen": False,
                         "arm_refusals": 0, "statustext": []}
         self.acks: list = []
+        self.trace: list | None = None  # (vehicle time, "ve" / "yawspeed", value) while set
 
     def pump(self, seconds: float = 0.0) -> None:
         """Read what arrives for ``seconds`` of wall time (at least one read)."""
@@ -78,9 +79,13 @@ class _Session:
             self.r.setdefault("fix_s", self.t)
             self.rel_alt = m.relative_alt * 1e-3
             self.vel_e = m.vy * 1e-2  # NED: vy is east
+            if self.trace is not None:
+                self.trace.append((self.t, "ve", self.vel_e))
         elif k == "ATTITUDE":
             self.t = m.time_boot_ms * 1e-3
             self.yawspeed = -m.yawspeed  # FRD yaw rate (clockwise) -> FLU (counter-clockwise)
+            if self.trace is not None:
+                self.trace.append((self.t, "yawspeed", self.yawspeed))
         elif k == "HOME_POSITION":
             self.r.setdefault("home_s", self.t)
         elif k == "FOLLOW_TARGET":
@@ -112,13 +117,23 @@ class _Session:
             0, self.c.target_system, self.c.target_component, self.M.MAV_FRAME_LOCAL_NED,
             0b0000010111000111, 0, 0, 0, 0.0, ve, 0.0, 0, 0, 0, 0, -yaw_rate)
 
-    def hold_for(self, sim_s: float, ve: float = 0.0, yaw_rate: float = 0.0, on_sample=None):
+    def hold_for(self, sim_s: float, ve: float = 0.0, yaw_rate: float = 0.0) -> float:
+        """Send this setpoint until ``sim_s`` of vehicle time have passed; returns the
+        vehicle time of the first one."""
         t0 = self.t
         while not (self.t - t0 >= sim_s):
             self.velocity(ve, yaw_rate)
             self.pump(0.05)
-            if on_sample is not None:
-                on_sample()
+        return t0
+
+    def crossing(self, key: str, level: float, t0: float) -> float:
+        """Vehicle time after ``t0`` at which ``key`` first reaches ``level`` (linear
+        interpolation between the messages' time stamps), NaN if never."""
+        pts = [(t, v) for t, k, v in (self.trace or ()) if k == key and t >= t0]
+        for (ta, va), (tb, vb) in zip(pts, pts[1:]):
+            if vb >= level > va:
+                return ta + (level - va) / (vb - va) * (tb - ta) - t0
+        return math.nan
 
 
 def scripted_session(url: str = "udpin:127.0.0.1:14550", wall_limit_s: float = 150.0) -> dict:
@@ -154,16 +169,14 @@ def scripted_session(url: str = "udpin:127.0.0.1:14550", wall_limit_s: float = 1
         s.pump(0.05)
     r["takeoff_s"] = s.t - t0
     s.hold_for(3.0)
-    samples: list = []
-    t_step = s.t
-    s.hold_for(5.0, STEP_M_S, on_sample=lambda: samples.append((s.t - t_step, s.vel_e)))
-    r["step_t63_s"] = next((t for t, v in samples if v >= 0.63 * STEP_M_S), math.nan)
-    r["step_t90_s"] = next((t for t, v in samples if v >= 0.90 * STEP_M_S), math.nan)
+    s.trace = []
+    t_step = s.hold_for(5.0, STEP_M_S)
+    r["step_t63_s"] = s.crossing("ve", 0.63 * STEP_M_S, t_step)
+    r["step_t90_s"] = s.crossing("ve", 0.90 * STEP_M_S, t_step)
     s.hold_for(4.0)
-    yaw: list = []
-    t_yaw = s.t
-    s.hold_for(3.0, 0.0, YAW_RATE, on_sample=lambda: yaw.append((s.t - t_yaw, s.yawspeed)))
-    r["yaw_t50_s"] = next((t for t, w in yaw if w >= 0.5 * YAW_RATE), math.nan)
+    t_yaw = s.hold_for(3.0, 0.0, YAW_RATE)
+    r["yaw_t50_s"] = s.crossing("yawspeed", 0.5 * YAW_RATE, t_yaw)
+    s.trace = None
     s.hold_for(2.0)
     s.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LAND)
     t_land = s.t

@@ -87,16 +87,19 @@ class VehicleSpec:
                              f"{self.bind_ip!r}")
 
 
-# Velocity setpoint shaping per (autopilot, physics), so that the emulated vehicle's
-# response identifies (aircap identify) as the real SITL's: PX4 1.14 SIH velocity tau 0.82 s
-# + delay 0.1 s, acceleration ~2.5 m/s^2, yaw ~3 ticks late; ArduCopter 4.7 tau 0.91 s,
-# no delay, ~3 m/s^2, yaw ~4 ticks late (aircap.safety.airframe.MEASURED;
-# tests/test_sitl_response.py checks the match).
+# Velocity setpoint shaping per (autopilot, physics), so that the emulated vehicle sent the
+# commands a real autopilot got in a flight responds as that autopilot did (identified as
+# `aircap identify` does; aircap.safety.airframe.MEASURED): PX4 1.14 SIH velocity tau 0.82 s
+# + delay 0.1 s, yaw ~0.3 s behind; ArduCopter 4.7 tau 0.91 s, yaw ~0.4 s behind, and its
+# 3 m/s step from a hover (63 % in 1.07 s, 90 % in 1.62 s) is jerk-limited, not a lag: a
+# lag with acceleration and jerk limits gets within ~20 % of both (0.74 s; 1.25 s / 1.7 s).
+# tests/test_sitl_response.py and the parity session (tests/test_autopilots_real.py) check.
 RESPONSE_SHAPING: dict[tuple[str, str], ResponseShaping] = {
-    ("px4", "jsbsim"): ResponseShaping(0.18, 2.8, 0.1),
-    ("px4", "kinematic"): ResponseShaping(0.67, 2.5, 0.15),
-    ("ardupilot", "jsbsim"): ResponseShaping(0.15, 3.0, 0.1),
-    ("ardupilot", "kinematic"): ResponseShaping(0.58, 3.0, 0.25),
+    # (tau, accel, yaw delay, lead = the physics' own lag, delay, jerk)
+    ("px4", "jsbsim"): ResponseShaping(0.74, 3.0, 0.2, 0.45, 0.0),
+    ("px4", "kinematic"): ResponseShaping(0.78, 3.0, 0.25, 0.25, 0.1),
+    ("ardupilot", "jsbsim"): ResponseShaping(0.5, 2.8, 0.1, 0.45, 0.0, 2.8),
+    ("ardupilot", "kinematic"): ResponseShaping(0.5, 2.8, 0.3, 0.25, 0.1, 2.8),
 }
 
 
