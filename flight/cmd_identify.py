@@ -48,8 +48,9 @@ def identify_log(path, phase: str = "track") -> dict:
                            "rms_rad_s": round(y.rms, 4),
                            "xcorr_lag_s": round(found.yaw_lag_s, 3)}
     c = derive(resp, SafetyConfig())
-    out["safety"] = {"vehicle_tau_s": c.vehicle_tau_s, "max_accel_xy_m_s2": c.max_accel_xy_m_s2,
-                     "brake_accel_xy_m_s2": c.brake_accel_xy_m_s2,
+    out["safety"] = {"vehicle_tau_s": round(c.vehicle_tau_s, 3),
+                     "max_accel_xy_m_s2": round(c.max_accel_xy_m_s2, 3),
+                     "brake_accel_xy_m_s2": round(c.brake_accel_xy_m_s2, 3),
                      "fence_margin_m": c.fence_margin_m}
     out["response"] = [round(v.tau_s, 2), round(v.delay_s, 2), round(resp.accel_xy_m_s2, 2)]
     return out

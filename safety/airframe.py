@@ -44,6 +44,9 @@ class VelocityResponse:
     yaw_tau_s: float = math.nan
     yaw_delay_s: float = math.nan
     source: str = ""
+    # the slowest delay + tau seen in other flights (NaN: tau + delay is all there is): the
+    # safety filter takes it, the emulation the typical one
+    slow_lag_s: float = math.nan
 
     def __post_init__(self):
         for name in ("tau_s", "delay_s", "accel_xy_m_s2"):
@@ -56,8 +59,10 @@ class VelocityResponse:
 
     @property
     def stop_lag_s(self) -> float:
-        """How long the vehicle keeps its velocity's worth of travel after a stop command."""
-        return self.tau_s + self.delay_s
+        """How long the vehicle keeps its velocity's worth of travel after a stop command
+        (the slowest one measured)."""
+        typical = self.tau_s + self.delay_s
+        return max(typical, self.slow_lag_s) if math.isfinite(self.slow_lag_s) else typical
 
 
 # Measured on the real SITLs of ../shared/autopilots with :func:`identify` on the logs of
@@ -65,14 +70,19 @@ class VelocityResponse:
 # walking person; PX4 at 2x, ArduCopter at 3x speed-up; `aircap identify d1.parquet`;
 # docs/fly-px4.md section 6c). The acceleration is the 99th percentile of what was flown
 # (at or below the autopilots' limits: MPC_ACC_HOR 3 m/s^2, WPNAV_ACCEL 2.5 m/s^2 + jerk
-# shaping), so it errs on the safe side. "kinematic" is the task model
+# shaping), so it errs on the safe side. PX4's lag grows with speed: 0.8-0.9 s in flights
+# at 1-2 m/s, 1.9 s in one where the policy asked 3.7-4.3 m/s and it flew 2.9-3.4 m/s (its
+# velocity loop's integrator against SIH's drag): slow_lag_s keeps the slow one for the
+# safety filter. ArduCopter: 0.91-0.93 s in every flight at 3x (1.06 s at 5x, where the
+# app's own latency counts five times): 1.0 s for the filter. "kinematic" is the task model
 # (aircap.task.dynamics); the Tello was never measured here: the task model's numbers.
 MEASURED: dict[str, VelocityResponse] = {
     "kinematic": VelocityResponse(0.25, 0.0, 5.0, 0.1, 0.0, "the task model"),
     "px4": VelocityResponse(0.82, 0.10, 2.4, 0.36, 0.08,
-                            "PX4 v1.14.0 SITL, SIH quadrotor x (identified 2026-12-21)"),
+                            "PX4 v1.14.0 SITL, SIH quadrotor x (identified 2026-12-21)", 1.9),
     "ardupilot": VelocityResponse(0.91, 0.0, 2.55, 0.08, 0.32,
-                                  "ArduCopter 4.7.0-dev SITL, quad + (identified 2026-12-21)"),
+                                  "ArduCopter 4.7.0-dev SITL, quad + (identified 2026-12-21)",
+                                  1.0),
     "tello": VelocityResponse(0.25, 0.0, 5.0, math.nan, math.nan,
                               "not measured: the task model's numbers"),
 }
@@ -240,7 +250,7 @@ def fence_overshoot_m(resp: VelocityResponse, cfg: SafetyConfig, run_s: float = 
                      max_alt_m=200.0)
     c = dataclasses.replace(cfg, fence_margin_m=1e-3, potential_enabled=False)
     vmax = cfg.max_speed_xy_m_s
-    tau, acc_max = resp.tau_s * slower, resp.accel_xy_m_s2
+    tau, acc_max = (resp.stop_lag_s - resp.delay_s) * slower, resp.accel_xy_m_s2
     sub = 0.01
     n_sub = max(1, round(cfg.tick_s / sub))
     lag_n = round(resp.delay_s * slower / sub)

@@ -10,10 +10,12 @@ Each flight runs inside its own network namespace (``unshare -rn``: a private lo
 no port clashes with the rest of the suite), as this file run as a script; the autopilots
 fly one after the other: run side by side with ArduCopter, PX4's SIH lost its simulated sensors
 after take-off in about half the runs ("No valid data from Baro 0", blind land), at 2x and
-at 1x alike; alone it flew every time. Speed-ups: PX4_SIM_SPEED_FACTOR=2, AP_SPEEDUP=3; the
+at 1x alike; alone it flew every time. Speed-ups: PX4_SIM_SPEED_FACTOR=2, AP_SPEEDUP=3 (5 for
+the kill and parity tests; at 5x the app's own latency shows as 0.25 s more delay); the
 app's clock follows the vehicle's time stamps (clock = "sim"), so 60 s is simulated time.
-The second test flies a short flight ending with a return on each, then one whose app is
-killed.
+The flight ends with ``end = "return"`` (RTL home, land, disarm). The second test kills the
+app while its drone flies at the fence; the third runs one scripted MAVLink session against
+real ArduCopter and aircap's emulation of it (parity).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ HOME = (47.397742, 8.545594, 488.0)  # aircap's default origin; both autopilots 
 # PX4 keeps its instance lock and socket in /tmp (/tmp/px4_lock-N, /tmp/px4-sock-N), which a
 # network namespace does not separate: a PX4 instance 0 of the user's (or a second test's)
 # would take this one's commands. Instances of their own, then (API link 14540 + i).
-PX4_INSTANCE = {"fly": 3, "kill": 4, "kill2": 5}
+PX4_INSTANCE = {"fly": 3, "kill": 4}
 FLY_S = 60.0
 WALL_LIMIT_S = 240
 
@@ -101,7 +103,8 @@ def _px4_copy(dst: Path) -> Path:
     return dst
 
 
-def _start(kind: str, work: Path, run_dir: str = "run", instance: int = 0) -> int:
+def _start(kind: str, work: Path, run_dir: str = "run", instance: int = 0,
+           apm_speedup: int = 3) -> int:
     env = dict(os.environ)
     if kind == "px4":
         root = work / "px4" if (work / "px4").exists() else _px4_copy(work / "px4")
@@ -115,7 +118,7 @@ def _start(kind: str, work: Path, run_dir: str = "run", instance: int = 0) -> in
         (run / "instance.parm").write_text("SYSID_THISMAV 1\n")
         log = open(run / "arducopter.log", "w")  # noqa: SIM115 - open for the child's life
         proc = subprocess.Popen(
-            [str(APM_DIR / "arducopter"), "--model", "+", "--speedup", "3",
+            [str(APM_DIR / "arducopter"), "--model", "+", "--speedup", str(apm_speedup),
              "--home", f"{HOME[0]},{HOME[1]},{HOME[2]},0",
              "--defaults", f"{APM_DIR / 'copter.parm'},{run / 'instance.parm'}", "-I", "0",
              "-w", "--serial0", "udpclient:127.0.0.1:14550",
@@ -273,7 +276,7 @@ def _fly(kind: str, work: Path) -> dict:
     out: dict = {"kind": kind}
 
     def go():
-        out.update(_fly_app(kind, work, "land", FLY_S, instance=inst))
+        out.update(_fly_app(kind, work, "return", FLY_S, instance=inst))
         out["wall_s"] = time.monotonic() - t_boot
         out["fence_items"] = _download_fence(kind)
 
@@ -360,30 +363,20 @@ def _wait_gone(pid: int, timeout_s: float = 15.0) -> None:
     os.kill(pid, 9)
 
 
-def _return_then_kill(kind: str, work: Path) -> dict:
-    """Inside the namespace: boot; fly 20 s and end with a return (RTL: home, land,
-    disarm); fly again and SIGKILL the app while it tracks: the autopilot's own offboard /
-    GUIDED-timeout behaviour must stop the drone inside the fence."""
+def _kill_at_the_fence(kind: str, work: Path) -> dict:
+    """Inside the namespace: boot, fly a person walking out of the fence, SIGKILL the app
+    as the drone flies at the fence: the autopilot's own offboard / GUIDED-timeout
+    behaviour and its fence must stop the drone inside the fence."""
     import signal
     import threading
 
     work.mkdir(parents=True, exist_ok=True)
     inst = PX4_INSTANCE["kill"]
-    pid = _start(kind, work, instance=inst)
+    pid = _start(kind, work, instance=inst, apm_speedup=5)
     out: dict = {"kind": kind}
 
     def go():
-        nonlocal pid, inst
         t0 = time.monotonic()
-        out["return"] = _fly_app(kind, work / "a", "return", 10.0, instance=inst)
-        if kind == "px4":
-            # PX4's SIH jitters on the ground after a landing ("Preflight Fail: horizontal
-            # velocity unstable") and may refuse to arm again for minutes: a fresh boot, as
-            # an instance of its own (nothing left of the first in /tmp/px4-*-N)
-            os.kill(pid, 15)
-            _wait_gone(pid)
-            inst = PX4_INSTANCE["kill2"]
-            pid = _start(kind, work, "run2", instance=inst)
         c = _second_link(kind)
         try:
             assert c.wait_heartbeat(timeout=20) is not None
@@ -449,12 +442,12 @@ def _return_then_kill(kind: str, work: Path) -> dict:
 
 def _parity(kind: str, work: Path) -> dict:
     """Inside the namespace: the scripted session (aircap.sim_sitl.parity) against real
-    ArduCopter, then against aircap's emulation of it (JSBSim physics), both at 3x."""
+    ArduCopter, then against aircap's emulation of it (JSBSim physics), both at 5x."""
     from aircap.sim_sitl.parity import scripted_session
 
     out: dict = {"kind": kind}
     work.mkdir(parents=True, exist_ok=True)
-    pid = _start("ardupilot", work)
+    pid = _start("ardupilot", work, apm_speedup=5)
     try:
         out["real"] = scripted_session(wall_limit_s=100.0)
     finally:
@@ -462,7 +455,7 @@ def _parity(kind: str, work: Path) -> dict:
         _wait_gone(pid)
     log = open(work / "sitl.log", "w")  # noqa: SIM115 - open for the child's life
     emu = subprocess.Popen([sys.executable, "-m", "aircap", "sitl", "--autopilot", "ardupilot",
-                            "--vehicles", "1", "--speed", "3", "--duration", "400"],
+                            "--vehicles", "1", "--speed", "5", "--duration", "400"],
                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     try:
         out["emulation"] = scripted_session(wall_limit_s=100.0)
@@ -515,9 +508,10 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
         assert r.get("error") is None, (k, r.get("error"), said)
         assert r["code"] == 0, (k, said)
         kinds = [e[1] for e in r["events"]]
-        for step in ("fence_uploaded", "arm", "takeoff", "tracking", "land", "landed"):
+        for step in ("fence_uploaded", "arm", "takeoff", "tracking", "return", "landed"):
             assert step in kinds, (k, step, kinds)
-        assert kinds.index("tracking") < kinds.index("land") < kinds.index("landed")
+        # end = "return": the autopilot's RTL brings it home and lands it, disarmed
+        assert kinds.index("tracking") < kinds.index("return") < kinds.index("landed")
         assert r["arm_refusals"] >= 1, k  # started right after boot: refused, retried
         assert r["track_s"] >= 0.9 * FLY_S - 5.0, (k, r["track_s"])
         assert 2.0 < r["dist_median_m"] < 15.0, (k, r["dist_median_m"])  # it followed
@@ -527,7 +521,10 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
 
         tau, delay, accel = r["response"]
         m = MEASURED[k]
-        assert tau + delay == pytest.approx(m.stop_lag_s, rel=0.2), (k, r["response"], m)
+        # (between the typical lag, which the emulation has, and the slowest measured,
+        # which the safety filter takes)
+        assert 0.8 * (m.tau_s + m.delay_s) <= tau + delay <= 1.15 * m.stop_lag_s, (
+            k, r["response"], m)
         assert accel >= 0.8 * m.accel_xy_m_s2, (k, r["response"], m)
         got = r["fence_items"]
         assert len(got) == len(expected), (k, got)
@@ -541,9 +538,8 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
 
 @pytest.mark.autopilot
 @pytest.mark.sitl
-def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
-    """On each real autopilot: a flight ending with ``end = "return"`` (the autopilot's RTL
-    brings it home and lands it, exit 0); then a flight whose `aircap fly` process is
+def test_real_autopilots_stop_when_aircap_dies_at_the_fence(tmp_path):
+    """On each real autopilot, a flight whose `aircap fly` process is
     SIGKILLed while it tracks a person walking out of the fence, as the drone flies at the
     fence (within 8 m of it, > 1 m/s towards it; MAVSDK dies with the app: no setpoint, no
     heartbeat). PX4 leaves offboard within its COM_OF_LOSS_T and lands; ArduCopter flies the
@@ -554,10 +550,6 @@ def test_real_autopilots_return_and_stop_when_aircap_dies(tmp_path):
     for k, r in results.items():
         assert r.get("error") is None, (k, r.get("error"), r.get("trace"),
                                         r.get("child_said"))
-        ret = r["return"]
-        assert ret["code"] == 0, (k, ret["said"])
-        kinds = [e[1] for e in ret["events"]]
-        assert "tracking" in kinds and "return" in kinds, (k, kinds)
         assert r["killed_while_tracking"], (k, r["child_said"])
         assert r["mode_at_kill"] == (6 << 16 if k == "px4" else 4), r  # offboard / GUIDED
         assert r["at_the_fence"], (k, r)  # killed flying at the fence
@@ -611,7 +603,7 @@ if __name__ == "__main__" and len(sys.argv) in (4, 5):
         _fly_app(kind_, work_, "land", 600.0, say=lambda s: print(s, flush=True),
                  instance=int(sys.argv[4]), person_cls=LinePerson)
         sys.exit(0)
-    run_ = {"fly": _fly, "kill": _return_then_kill, "parity": _parity}[mode]
+    run_ = {"fly": _fly, "kill": _kill_at_the_fence, "parity": _parity}[mode]
     try:
         res = run_(kind_, work_)
     except Exception as e:  # noqa: BLE001 - reported to the test as the result

@@ -268,9 +268,14 @@ def test_fuzz_then_spoof_a_flying_app(tmp_path):
     ts = np.array(t["t_s"])
     in_spoof = (ts >= spoof_t[0]) & (ts <= spoof_t[-1] + 3.0)
     assert in_spoof.sum() > 50
-    for key_e, key_n in (("person_e_m", "person_n_m"), ("pos_e_m", "pos_n_m")):
-        e, n = np.array(t[key_e])[in_spoof], np.array(t[key_n])[in_spoof]
-        j = np.clip(np.searchsorted(spoof_t, ts[in_spoof]), 0, len(spoof_t) - 1)
-        d = np.hypot(e - spoof_p[j, 0], n - spoof_p[j, 1])
-        assert np.nanmin(d) > 18.0, (key_e, np.nanmin(d))
+    j = np.clip(np.searchsorted(spoof_t, ts[in_spoof]), 0, len(spoof_t) - 1)
+    col = {k: np.array(t[k])[in_spoof] for k in ("person_e_m", "person_n_m", "pos_e_m",
+                                                  "pos_n_m")}
+    d_est = np.hypot(col["person_e_m"] - spoof_p[j, 0], col["person_n_m"] - spoof_p[j, 1])
+    assert np.nanmin(d_est) > 18.0, np.nanmin(d_est)  # the estimate stayed with the person
+    # and the drone stayed with the estimate, far nearer it than the spoof (its distance
+    # behind the person depends on the airframe's response, not on the spoof)
+    d_drone_spoof = np.hypot(col["pos_e_m"] - spoof_p[j, 0], col["pos_n_m"] - spoof_p[j, 1])
+    d_drone_est = np.hypot(col["pos_e_m"] - col["person_e_m"], col["pos_n_m"] - col["person_n_m"])
+    assert np.nanmin(d_drone_spoof - d_drone_est) > 5.0, np.nanmin(d_drone_spoof - d_drone_est)
     assert "feed follow_target (UNSIGNED)" in said and "gated" in said

@@ -132,7 +132,7 @@ def test_the_default_filter_overshoots_a_real_autopilot_and_the_derived_one_does
         resp = MEASURED[kind]
         assert fence_overshoot_m(resp, base) > 1.5, kind
         c = derive(resp, base)
-        assert c.vehicle_tau_s == pytest.approx(resp.tau_s + resp.delay_s, abs=1e-3)
+        assert c.vehicle_tau_s == pytest.approx(resp.stop_lag_s, abs=1e-3)
         over = fence_overshoot_m(resp, c)
         assert over <= c.fence_margin_m - base.fence_margin_m + 1e-9, (kind, over, c)
     # a much slower, later vehicle: the overshoot is measured and becomes margin
@@ -170,8 +170,8 @@ def test_each_drone_gets_its_airframes_filter_settings():
     d1, d2, d3 = cfg.drones
     c1, c2, c3 = (cfg.safety_config(d) for d in (d1, d2, d3))
     px4, apm = MEASURED["px4"], MEASURED["ardupilot"]
-    assert c1.vehicle_tau_s == pytest.approx(px4.tau_s + px4.delay_s, abs=1e-3)
-    assert c2.vehicle_tau_s == pytest.approx(apm.tau_s, abs=1e-3)
+    assert c1.vehicle_tau_s == pytest.approx(px4.stop_lag_s, abs=1e-3) == 1.9
+    assert c2.vehicle_tau_s == pytest.approx(apm.stop_lag_s, abs=1e-3)
     assert c3.vehicle_tau_s == pytest.approx(1.3) and c3.max_accel_xy_m_s2 == 2.0
     assert c1.max_speed_xy_m_s == c3.max_speed_xy_m_s == 4.0  # [safety] applies to all
     assert cfg.safety_config().vehicle_tau_s == SafetyConfig().vehicle_tau_s

@@ -308,7 +308,7 @@ def test_clean_link_counters_and_faulty_link_path():
 def test_bench_reports_campaign_line(capsys):
     p = argparse.ArgumentParser()
     bench.add_arguments(p)
-    args = p.parse_args(["--json", "--no-split", "--sim-seconds", "0.5",
+    args = p.parse_args(["--json", "--no-split", "--no-real", "--sim-seconds", "0.5",
                          "--cases", "2:kinematic,2:kinematic:campaign"])
     assert bench.run(args) == 0
     res = json.loads(capsys.readouterr().out)["results"]

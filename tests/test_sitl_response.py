@@ -94,7 +94,7 @@ def test_the_emulation_responds_as_the_real_autopilot(autopilot, dynamics):
     # session). A lag with acceleration and jerk limits meets both within ~20 %, no closer
     # (it is 0.74 s here, and 1.25 s / 1.7-1.8 s on the step); PX4's is a plain lag.
     tol = 0.22 if autopilot == "ardupilot" else 0.1
-    assert lag == pytest.approx(real.stop_lag_s, rel=tol), (autopilot, dynamics, found)
+    assert lag == pytest.approx(real.tau_s + real.delay_s, rel=tol), (autopilot, dynamics, found)
     ratio = r.accel_xy_m_s2 / real.accel_xy_m_s2
     assert 0.85 < ratio < 1.15, (autopilot, dynamics, found)
     real_yaw = real.yaw_tau_s + real.yaw_delay_s
