@@ -73,8 +73,8 @@ class VelocityResponse:
 # shaping), so it errs on the safe side. PX4's lag grows with speed: 0.8-0.9 s in flights
 # at 1-2 m/s, 1.9 s in one where the policy asked 3.7-4.3 m/s and it flew 2.9-3.4 m/s (its
 # velocity loop's integrator against SIH's drag): slow_lag_s keeps the slow one for the
-# safety filter. ArduCopter: 0.91-0.93 s in every flight at 3x (1.06 s at 5x, where the
-# app's own latency counts five times): 1.0 s for the filter. "kinematic" is the task model
+# safety filter. ArduCopter: 0.91-1.17 s over six flights at 3x (1.06 s at 5x, where the
+# app's own latency counts five times): 1.2 s for the filter. "kinematic" is the task model
 # (aircap.task.dynamics); the Tello was never measured here: the task model's numbers.
 MEASURED: dict[str, VelocityResponse] = {
     "kinematic": VelocityResponse(0.25, 0.0, 5.0, 0.1, 0.0, "the task model"),
@@ -82,7 +82,7 @@ MEASURED: dict[str, VelocityResponse] = {
                             "PX4 v1.14.0 SITL, SIH quadrotor x (identified 2026-12-21)", 1.9),
     "ardupilot": VelocityResponse(0.91, 0.0, 2.55, 0.08, 0.32,
                                   "ArduCopter 4.7.0-dev SITL, quad + (identified 2026-12-21)",
-                                  1.0),
+                                  1.2),
     "tello": VelocityResponse(0.25, 0.0, 5.0, math.nan, math.nan,
                               "not measured: the task model's numbers"),
 }

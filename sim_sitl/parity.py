@@ -12,6 +12,8 @@ a speed-up does not change the figures. What it reports:
 - ``fix_s``, ``home_s``, ``armed_s``, ``arm_refusals``: boot to position, HOME_POSITION, arm;
 - ``takeoff_s``: NAV_TAKEOFF accepted to 95 % of 6 m; ``land_s``: LAND to disarmed;
 - ``step_t63_s`` / ``step_t90_s``: from the first 3 m/s setpoint to 63 % / 90 % of it;
+  ``step_lag_s``: the step's lag, the integral of (1 - v / 3 m/s) over its 5 s (delay + tau
+  for a first-order vehicle, model-free otherwise);
 - ``yaw_t50_s``: from the first 1 rad/s yaw-rate setpoint to half of it (ATTITUDE yawspeed);
 - ``follow_target_seen``: a FOLLOW_TARGET arrived on this link.
 
@@ -126,6 +128,15 @@ class _Session:
             self.pump(0.05)
         return t0
 
+    def lag(self, key: str, level: float, t0: float, t1: float) -> float:
+        """The step's lag: the integral of (1 - value / level) from t0 to t1 (trapezoids on
+        the messages' time stamps) = how much later than an instant response the vehicle
+        covers the same distance; for a stop, v0 x this is the travel after the command."""
+        pts = [(t0, 0.0)] + [(t, v) for t, k, v in (self.trace or ()) if k == key
+                             and t0 < t <= t1]
+        return sum(0.5 * ((1 - va / level) + (1 - vb / level)) * (tb - ta)
+                   for (ta, va), (tb, vb) in zip(pts, pts[1:]))
+
     def crossing(self, key: str, level: float, t0: float) -> float:
         """Vehicle time after ``t0`` at which ``key`` first reaches ``level`` (linear
         interpolation between the messages' time stamps), NaN if never."""
@@ -173,6 +184,7 @@ def scripted_session(url: str = "udpin:127.0.0.1:14550", wall_limit_s: float = 1
     t_step = s.hold_for(5.0, STEP_M_S)
     r["step_t63_s"] = s.crossing("ve", 0.63 * STEP_M_S, t_step)
     r["step_t90_s"] = s.crossing("ve", 0.90 * STEP_M_S, t_step)
+    r["step_lag_s"] = s.lag("ve", STEP_M_S, t_step, t_step + 5.0)
     s.hold_for(4.0)
     t_yaw = s.hold_for(3.0, 0.0, YAW_RATE)
     r["yaw_t50_s"] = s.crossing("yawspeed", 0.5 * YAW_RATE, t_yaw)

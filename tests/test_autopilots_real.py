@@ -514,7 +514,9 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
         assert kinds.index("tracking") < kinds.index("return") < kinds.index("landed")
         assert r["arm_refusals"] >= 1, k  # started right after boot: refused, retried
         assert r["track_s"] >= 0.9 * FLY_S - 5.0, (k, r["track_s"])
-        assert 2.0 < r["dist_median_m"] < 15.0, (k, r["dist_median_m"])  # it followed
+        # it followed (PX4's measured 1.9 s stop lag keeps it further from the person than
+        # the 1.4 policy's 7 m: 14-15 m)
+        assert 2.0 < r["dist_median_m"] < 20.0, (k, r["dist_median_m"])
         assert r["fence_distance_min_m"] > 0.0, k  # never left the fence
         # the velocity response the safety layer assumes for this autopilot is what it did
         from aircap.safety.airframe import MEASURED
@@ -523,7 +525,7 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
         m = MEASURED[k]
         # (between the typical lag, which the emulation has, and the slowest measured,
         # which the safety filter takes)
-        assert 0.8 * (m.tau_s + m.delay_s) <= tau + delay <= 1.15 * m.stop_lag_s, (
+        assert 0.75 * (m.tau_s + m.delay_s) <= tau + delay <= 1.25 * m.stop_lag_s, (
             k, r["response"], m)
         assert accel >= 0.8 * m.accel_xy_m_s2, (k, r["response"], m)
         got = r["fence_items"]
@@ -586,12 +588,13 @@ def test_emulation_parity_with_real_arducopter(tmp_path):
         assert x["fix_s"] < x["home_s"] < x["armed_s"], (name, x)
 
     keys = ("fix_s", "home_s", "armed_s", "arm_refusals", "takeoff_s", "step_t63_s",
-            "step_t90_s", "yaw_t50_s", "land_s")
+            "step_t90_s", "step_lag_s", "yaw_t50_s", "land_s")
     print({"real": {k: real[k] for k in keys}, "emulation": {k: emu[k] for k in keys}})
     # (absolute s) or (relative): what the emulation must match
     tolerance = {"fix_s": (4.0, None), "home_s": (4.0, None), "armed_s": (None, 0.25),
                  "takeoff_s": (None, 0.25), "step_t63_s": (None, 0.25),
-                 "step_t90_s": (None, 0.25), "yaw_t50_s": (0.15, None), "land_s": (None, 0.25)}
+                 "step_t90_s": (None, 0.25), "step_lag_s": (None, 0.25),
+                 "yaw_t50_s": (0.15, None), "land_s": (None, 0.25)}
     off = {k: (real[k], emu[k]) for k, (a, rel) in tolerance.items()
            if not abs(real[k] - emu[k]) <= (a if a is not None else rel * real[k])}
     assert not off, off

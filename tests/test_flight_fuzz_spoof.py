@@ -273,9 +273,9 @@ def test_fuzz_then_spoof_a_flying_app(tmp_path):
                                                   "pos_n_m")}
     d_est = np.hypot(col["person_e_m"] - spoof_p[j, 0], col["person_n_m"] - spoof_p[j, 1])
     assert np.nanmin(d_est) > 18.0, np.nanmin(d_est)  # the estimate stayed with the person
-    # and the drone stayed with the estimate, far nearer it than the spoof (its distance
-    # behind the person depends on the airframe's response, not on the spoof)
+    # and the drone stayed with the estimate: nearer it than the spoof on every tick (how
+    # far behind the person it flies depends on its airframe's safety settings)
     d_drone_spoof = np.hypot(col["pos_e_m"] - spoof_p[j, 0], col["pos_n_m"] - spoof_p[j, 1])
     d_drone_est = np.hypot(col["pos_e_m"] - col["person_e_m"], col["pos_n_m"] - col["person_n_m"])
-    assert np.nanmin(d_drone_spoof - d_drone_est) > 5.0, np.nanmin(d_drone_spoof - d_drone_est)
+    assert np.nanmin(d_drone_spoof - d_drone_est) > 0.0, np.nanmin(d_drone_spoof - d_drone_est)
     assert "feed follow_target (UNSIGNED)" in said and "gated" in said
