@@ -5,10 +5,13 @@ The filter (aircap.safety.filter) reasons with a first-order vehicle: the veloci
 the command with time constant ``SafetyConfig.vehicle_tau_s`` and no delay, and it stops at
 ``p + lag * v``. Real autopilots answer later and slower. Measured on the real SITLs in
 ``../shared/autopilots`` (flight logs of `aircap fly` with policy 1.4, fitted by
-:func:`identify` below): PX4 1.14 SIH and ArduCopter 4.7 each take a dead time before the
-velocity moves at all, then follow with a lag of their own. A vehicle with dead time ``d``
-and time constant ``tau`` that is told to stop still flies ``(d + tau) v``: the filter's
-model gets ``vehicle_tau_s = d + tau``. What the first-order model still gets wrong in
+:func:`identify` below): PX4 1.14 SIH takes 0.1 s before its velocity moves, then follows
+with a 0.8 s lag, and up to 1.9 s of lag in all when driven at 3+ m/s; ArduCopter 4.7 lags
+0.9-1.2 s. A vehicle with dead time ``d`` and time constant ``tau`` that is told to stop
+still flies ``(d + tau) v``: the filter's model gets ``vehicle_tau_s`` = the slowest
+``d + tau`` measured. The fit is of a nonlinear vehicle (acceleration and jerk limits, an
+integrator against drag) by a linear model, so it depends on how hard the flight drove it:
+the table keeps the spread (typical for the emulation, slowest for the filter). What the first-order model still gets wrong in
 transients (the vehicle turning into the fence while the filter believes it already
 answered) is measured, not guessed: :func:`fence_overshoot_m` flies the filter against a
 dead-time-plus-lag vehicle with those numbers at full speed into a fence, and the overshoot

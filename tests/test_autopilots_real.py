@@ -104,7 +104,7 @@ def _px4_copy(dst: Path) -> Path:
 
 
 def _start(kind: str, work: Path, run_dir: str = "run", instance: int = 0,
-           apm_speedup: int = 3) -> int:
+           apm_speedup: int = 3, apm_params: str = "") -> int:
     env = dict(os.environ)
     if kind == "px4":
         root = work / "px4" if (work / "px4").exists() else _px4_copy(work / "px4")
@@ -115,7 +115,7 @@ def _start(kind: str, work: Path, run_dir: str = "run", instance: int = 0,
         # process stays ArduPilot SITL's parent, as it needs
         run = work / "run"
         run.mkdir(parents=True, exist_ok=True)
-        (run / "instance.parm").write_text("SYSID_THISMAV 1\n")
+        (run / "instance.parm").write_text("SYSID_THISMAV 1\n" + apm_params)
         log = open(run / "arducopter.log", "w")  # noqa: SIM115 - open for the child's life
         proc = subprocess.Popen(
             [str(APM_DIR / "arducopter"), "--model", "+", "--speedup", str(apm_speedup),
@@ -273,6 +273,7 @@ def _fly(kind: str, work: Path) -> dict:
     t_boot = time.monotonic()
     inst = PX4_INSTANCE["fly"]
     pid = _start(kind, work, instance=inst)
+    os.nice(5)  # the app (and MAVSDK's server) below the autopilot: SIH must not starve
     out: dict = {"kind": kind}
 
     def go():
@@ -338,9 +339,9 @@ def _fence_distance(p) -> float:
 
 def _at_the_fence(samples) -> bool:
     """A stop condition for _observe: flying east towards the field's east edge (x = 30),
-    within 8 m of it, faster than 1 m/s."""
+    within 8 m of it, faster than 1.5 m/s."""
     a = samples[-1]
-    return a["e"] > 22.0 and a["ve"] > 1.0
+    return a["e"] > 22.0 and a["ve"] > 1.5
 
 
 def _disarmed_for(s: float):
@@ -372,7 +373,10 @@ def _kill_at_the_fence(kind: str, work: Path) -> dict:
 
     work.mkdir(parents=True, exist_ok=True)
     inst = PX4_INSTANCE["kill"]
-    pid = _start(kind, work, instance=inst, apm_speedup=5)
+    # ArduCopter's fence avoidance (AC_Avoid) off: else it stops the drone 2 m inside the
+    # fence and the fence's own breach action (FENCE_ACTION 1: RTL) never has to act
+    pid = _start(kind, work, instance=inst, apm_speedup=5, apm_params="AVOID_ENABLE 0\n")
+    os.nice(5)  # the app (and MAVSDK's server) below the autopilot: SIH must not starve
     out: dict = {"kind": kind}
 
     def go():
@@ -399,9 +403,10 @@ def _kill_at_the_fence(kind: str, work: Path) -> dict:
             child.send_signal(signal.SIGKILL)
             child.wait(10)
             out["killed_while_tracking"] = tracking
-            # PX4 lands and disarms by itself (bounded at 40 s); ArduCopter: 15 s
+            # PX4 lands and disarms by itself (bounded at 40 s); ArduCopter: 12 s (60 s of
+            # its time at 5x)
             after = (_observe(c, 40.0, kind, until=_disarmed_for(1.0)) if kind == "px4"
-                     else _observe(c, 15.0, kind))
+                     else _observe(c, 12.0, kind))
             tracked_mode = 6 << 16 if kind == "px4" else 4
             out["mode_at_kill"] = before[-1]["mode"] if before else None
             out["child_said"] = [ln.rstrip() for ln in lines[-15:]]
@@ -428,6 +433,8 @@ def _kill_at_the_fence(kind: str, work: Path) -> dict:
                 "fence_m_at_kill": before[-1]["fence_m"] if before else math.nan,
                 "ve_at_kill_m_s": before[-1]["ve"] if before else math.nan,
                 "fence_m_min": min(a["fence_m"] for a in after) if after else math.nan,
+                "first_outside_s": next((a["t"] - t_kill for a in after if a["fence_m"] < 0),
+                                        None),
             }
         finally:
             c.close()
@@ -541,13 +548,13 @@ def test_fly_real_px4_and_arducopter_right_after_boot(tmp_path):
 @pytest.mark.autopilot
 @pytest.mark.sitl
 def test_real_autopilots_stop_when_aircap_dies_at_the_fence(tmp_path):
-    """On each real autopilot, a flight whose `aircap fly` process is
-    SIGKILLed while it tracks a person walking out of the fence, as the drone flies at the
-    fence (within 8 m of it, > 1 m/s towards it; MAVSDK dies with the app: no setpoint, no
-    heartbeat). PX4 leaves offboard within its COM_OF_LOSS_T and lands; ArduCopter flies the
-    last velocity for GUID_TIMEOUT (3 s) until its fence avoidance (AC_Avoid, the uploaded
-    fence) stops it, and then holds in GUIDED (copter.parm's FS_GCS_ENABLE = 0: no GCS
-    failsafe). Neither leaves the fence."""
+    """On each real autopilot, a flight whose `aircap fly` process is SIGKILLed while it
+    tracks a person walking out of the fence, as the drone flies at the fence (within 8 m
+    of it, > 1.5 m/s towards it; MAVSDK dies with the app: no setpoint, no heartbeat).
+    PX4 leaves offboard within its COM_OF_LOSS_T and lands. ArduCopter (its fence avoidance
+    off, so that the fence's own action is what is tried) flies the last velocity for
+    GUID_TIMEOUT (3 s): where that carries it over the fence, FENCE_ACTION (1: RTL) takes
+    it and brings it back; else it holds in GUIDED (copter.parm's FS_GCS_ENABLE = 0)."""
     results = _run_both("kill", tmp_path)
     for k, r in results.items():
         assert r.get("error") is None, (k, r.get("error"), r.get("trace"),
@@ -556,17 +563,22 @@ def test_real_autopilots_stop_when_aircap_dies_at_the_fence(tmp_path):
         assert r["mode_at_kill"] == (6 << 16 if k == "px4" else 4), r  # offboard / GUIDED
         assert r["at_the_fence"], (k, r)  # killed flying at the fence
         a = r["after_kill"]
-        assert a["fence_m_at_kill"] < 8.5 and a["ve_at_kill_m_s"] > 1.0, (k, a)
-        assert a["fence_m_min"] > 0.0, (k, a)  # the autopilot kept it inside the fence
+        assert a["fence_m_at_kill"] < 8.5 and a["ve_at_kill_m_s"] > 1.5, (k, a)
         assert a["samples"] > 20, (k, a)
-        assert a["max_abs_en_m"] < 30.0, (k, a)  # inside the fence's field
-        assert a["speed_end_m_s"] < 0.8, (k, a)  # it stopped
+        assert a["fence_m_min"] > -5.0, (k, a)  # never far outside
         if k == "px4":
+            assert a["fence_m_min"] > 0.0, (k, a)  # it stopped inside the fence
             assert a["first_mode_change_s"] is not None and a["first_mode_change_s"] < 3.0, a
             assert a["armed_end"] is False and a["u_end_m"] < 0.5, a  # landed, disarmed
-        else:  # GUIDED all along: it never changed mode
-            assert a["first_mode_change_s"] is None, a
-            assert a["armed_end"] is True and a["mode_end"] == 4 and a["u_end_m"] > 4.0, a
+            assert a["speed_end_m_s"] < 0.8, (k, a)
+        elif a["first_outside_s"] is not None:  # over the fence: its action took it home
+            assert 6 in a["modes"] or 9 in a["modes"], (k, a)  # RTL or LAND
+            assert a["first_mode_change_s"] is not None, (k, a)
+            assert a["first_mode_change_s"] < a["first_outside_s"] + 2.0, (k, a)
+        else:  # GUID_TIMEOUT ran out inside the fence: GUIDED all along, hovering
+            assert a["first_mode_change_s"] is None and a["mode_end"] == 4, (k, a)
+            assert a["armed_end"] is True and a["u_end_m"] > 4.0, (k, a)
+            assert a["speed_end_m_s"] < 0.8, (k, a)
     print({k: {"wall_s": r["wall_s"], "speed_at_kill_m_s": r["speed_at_kill_m_s"],
                **r["after_kill"]} for k, r in results.items()})
 
@@ -607,6 +619,12 @@ if __name__ == "__main__" and len(sys.argv) in (4, 5):
                  instance=int(sys.argv[4]), person_cls=LinePerson)
         sys.exit(0)
     run_ = {"fly": _fly, "kill": _kill_at_the_fence, "parity": _parity}[mode]
+    # The safety filter's numba kernel compiled (fresh install: ~25 s of both cores) before
+    # an autopilot boots: compiled while PX4 SIH ran at 2x, it starved SIH, whose simulated
+    # sensors then timed out after take-off ("No valid data from Baro 0", blind land)
+    from aircap.flight.cmd_demo import _warm_compiled_kernels
+
+    _warm_compiled_kernels([])
     try:
         res = run_(kind_, work_)
     except Exception as e:  # noqa: BLE001 - reported to the test as the result
