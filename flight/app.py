@@ -515,7 +515,8 @@ class FlightApp:
             _, resp = self.cfg.airframe(dr.cfg)
             self._event(dr, "airframe",
                         f"{resp.source}: velocity tau {resp.tau_s:g} s, delay "
-                        f"{resp.delay_s:g} s, accel {resp.accel_xy_m_s2:g} m/s^2 -> filter "
+                        f"{resp.delay_s:g} s (slowest lag {resp.stop_lag_s:g} s), accel "
+                        f"{resp.accel_xy_m_s2:g} m/s^2 -> filter "
                         f"vehicle_tau_s {c.vehicle_tau_s:g} s, max_accel_xy "
                         f"{c.max_accel_xy_m_s2:g} m/s^2, fence_margin_m {c.fence_margin_m:g} m")
             return parts

@@ -10,8 +10,8 @@ Each flight runs inside its own network namespace (``unshare -rn``: a private lo
 no port clashes with the rest of the suite), as this file run as a script; the autopilots
 fly one after the other: run side by side with ArduCopter, PX4's SIH lost its simulated sensors
 after take-off in about half the runs ("No valid data from Baro 0", blind land), at 2x and
-at 1x alike; alone it flew every time. Speed-ups: PX4_SIM_SPEED_FACTOR=2, AP_SPEEDUP=3 (5 for
-the kill and parity tests; at 5x the app's own latency shows as 0.25 s more delay); the
+at 1x alike; alone it flew every time. Speed-ups: PX4_SIM_SPEED_FACTOR=2, AP_SPEEDUP=5 (at 5x the
+app's own latency shows in ArduCopter's identified response as ~0.2 s more delay); the
 app's clock follows the vehicle's time stamps (clock = "sim"), so 60 s is simulated time.
 The flight ends with ``end = "return"`` (RTL home, land, disarm). The second test kills the
 app while its drone flies at the fence; the third runs one scripted MAVLink session against
@@ -272,7 +272,7 @@ def _fly(kind: str, work: Path) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     t_boot = time.monotonic()
     inst = PX4_INSTANCE["fly"]
-    pid = _start(kind, work, instance=inst)
+    pid = _start(kind, work, instance=inst, apm_speedup=5)
     os.nice(5)  # the app (and MAVSDK's server) below the autopilot: SIH must not starve
     out: dict = {"kind": kind}
 
@@ -449,7 +449,7 @@ def _kill_at_the_fence(kind: str, work: Path) -> dict:
 
 def _parity(kind: str, work: Path) -> dict:
     """Inside the namespace: the scripted session (aircap.sim_sitl.parity) against real
-    ArduCopter, then against aircap's emulation of it (JSBSim physics), both at 5x."""
+    ArduCopter at 5x, then against aircap's emulation of it (JSBSim physics) at 8x."""
     from aircap.sim_sitl.parity import scripted_session
 
     out: dict = {"kind": kind}
@@ -462,7 +462,7 @@ def _parity(kind: str, work: Path) -> dict:
         _wait_gone(pid)
     log = open(work / "sitl.log", "w")  # noqa: SIM115 - open for the child's life
     emu = subprocess.Popen([sys.executable, "-m", "aircap", "sitl", "--autopilot", "ardupilot",
-                            "--vehicles", "1", "--speed", "5", "--duration", "400"],
+                            "--vehicles", "1", "--speed", "8", "--duration", "400"],
                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     try:
         out["emulation"] = scripted_session(wall_limit_s=100.0)
