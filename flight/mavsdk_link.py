@@ -406,7 +406,35 @@ class MavsdkLink(VehicleLink):
             from mavsdk.asyncio.plugins.param import ParamAsync
 
             await ParamAsync(self._system).set_param_int("FENCE_ENABLE", 1)
+        await self._cap_return_altitude(fence)
         return True
+
+    async def _cap_return_altitude(self, fence) -> None:
+        """Keep the autopilot's own return (RTL) under the fence's ceiling: real PX4 1.14's
+        RTL climbed to RTL_DESCEND_ALT (30 m) above a 20 m fence ceiling, breached it
+        ("Geofence violation") and never landed. Lowered to 2 m under the ceiling (the
+        ceiling taken above the origin, where the home is in aircap's frame); a value
+        already lower is kept; never below 3 m."""
+        ceiling = float(getattr(fence, "max_alt_m", math.inf))
+        if not math.isfinite(ceiling) or ceiling - 2.0 < 3.0:
+            return
+        top = ceiling - 2.0
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        param = ParamAsync(self._system)
+        if self.kind == "px4":  # metres above home, floats; descend alt <= return alt
+            todo = [(n, top, param.get_param_float, param.set_param_float)
+                    for n in ("RTL_RETURN_ALT", "RTL_DESCEND_ALT")]
+        elif self.kind == "ardupilot":  # RTL_ALT: centimetres above home
+            todo = [("RTL_ALT", int(top * 100.0), param.get_param_int, param.set_param_int)]
+        else:
+            return
+        for name, value, get, put in todo:
+            try:
+                if await get(name) > value:
+                    await put(name, value)
+            except Exception as e:  # noqa: BLE001 - a parameter this autopilot lacks
+                _log.warning("return altitude: %s not capped (%s)", name, e)
 
     async def arm(self) -> None:
         # Both autopilots refuse to arm for a while after boot: PX4 1.14 answers

@@ -212,6 +212,7 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("GF_MAX_VER_DIST", False, 0.0, 0.0, 10000.0),
     ParamSpec("MIS_TAKEOFF_ALT", False, 2.5, 0.0, 80.0),
     ParamSpec("RTL_RETURN_ALT", False, 60.0, 0.0, 150.0),
+    ParamSpec("RTL_DESCEND_ALT", False, 30.0, 0.0, 100.0),  # stored (aircap caps it); RTL uses RETURN_ALT
     ParamSpec("MPC_XY_VEL_MAX", False, 12.0, 0.0, 20.0),
     ParamSpec("MPC_Z_VEL_MAX_UP", False, 3.0, 0.5, 8.0),
     ParamSpec("MPC_Z_VEL_MAX_DN", False, 1.5, 0.5, 4.0),

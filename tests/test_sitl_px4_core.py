@@ -754,14 +754,15 @@ def test_reply_flood_is_bounded_and_telemetry_still_flows():
     v = make_vehicle(config=Px4Config(max_queued_messages=100))
     gcs = ScriptedGcs(v)
     gcs.run(1.1)
-    for _ in range(50):  # 50 x 22 parameter values between two polls
+    n_params = len(v.PARAM_SPECS)
+    for _ in range(50):  # 50 x every parameter value between two polls
         gcs.tx.param_request_list_send(1, 1)
     gcs.flush()
     out = v.poll(gcs.t + 1.0)
     msgs = M.MAVLink(None).parse_buffer(b"".join(out)) or []
     kinds = [m.get_type() for m in msgs]
     assert kinds.count("PARAM_VALUE") == 100 and "HEARTBEAT" in kinds
-    assert v.drops["tx_queue_overflow"] == 50 * 22 - 100
+    assert v.drops["tx_queue_overflow"] == 50 * n_params - 100
     v.receive(b"\xfd", math.nan)
     assert v.drops["bad_time"] == 1
 
